@@ -1,0 +1,152 @@
+//! Per-frame match state that grows and shrinks one episode at a time.
+//!
+//! Each frame keeps *every* kept representative (one per other episode that reaches `ρ`), not
+//! just the top `m`: a frame's representative in episode `e` depends on `e` alone, so adding an
+//! episode adds one entry per frame and deleting one removes it, with no recomputation, capped
+//! or not. The cap is applied when the corrected label is read.
+
+use super::exact::PairMatches;
+
+/// Slot of an episode within its task's state: stable while the episode is stored.
+pub type Slot = u32;
+
+/// A kept representative of a frame in another episode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Match {
+    pub episode: Slot,
+    /// Stored frame index within that episode.
+    pub k: u32,
+    pub sim: f64,
+}
+
+/// The matches and best similarities of every frame of one task.
+#[derive(Debug, Clone, Default)]
+pub struct MatchState {
+    /// `frames[slot][k]`: the kept representatives of frame `k` of episode `slot`.
+    frames: Vec<Vec<Vec<Match>>>,
+    /// Best in-band cross-episode f32 similarity per frame (`-inf` if none in band).
+    best_band: Vec<Vec<f32>>,
+    /// Best cross-episode f32 similarity per frame regardless of band (tracked when asked).
+    best_any: Vec<Vec<f32>>,
+    live: Vec<bool>,
+}
+
+impl MatchState {
+    /// Makes room for an episode of `n` frames in `slot` (slots may be sparse).
+    pub fn insert_episode(&mut self, slot: Slot, n: usize) {
+        let s = slot as usize;
+        if self.frames.len() <= s {
+            self.frames.resize_with(s + 1, Vec::new);
+            self.best_band.resize_with(s + 1, Vec::new);
+            self.best_any.resize_with(s + 1, Vec::new);
+            self.live.resize(s + 1, false);
+        }
+        self.frames[s] = vec![Vec::new(); n];
+        self.best_band[s] = vec![f32::NEG_INFINITY; n];
+        self.best_any[s] = vec![f32::NEG_INFINITY; n];
+        self.live[s] = true;
+    }
+
+    /// Records the outcome of matching `a` against `b` into both episodes' frames.
+    pub fn add_pair(&mut self, a: Slot, b: Slot, pair: &PairMatches) {
+        self.add_direction(a, b, &pair.a_in_b, &pair.a_best_band, &pair.a_best_any);
+        self.add_direction(b, a, &pair.b_in_a, &pair.b_best_band, &pair.b_best_any);
+    }
+
+    fn add_direction(
+        &mut self,
+        query: Slot,
+        other: Slot,
+        reps: &[Option<super::exact::Rep>],
+        best_band: &[f32],
+        best_any: &[f32],
+    ) {
+        let q = query as usize;
+        for (k, rep) in reps.iter().enumerate() {
+            if let Some(r) = rep {
+                self.frames[q][k].push(Match {
+                    episode: other,
+                    k: r.k,
+                    sim: r.sim,
+                });
+            }
+        }
+        for (dst, &s) in self.best_band[q].iter_mut().zip(best_band) {
+            *dst = dst.max(s);
+        }
+        for (dst, &s) in self.best_any[q].iter_mut().zip(best_any) {
+            *dst = dst.max(s);
+        }
+    }
+
+    /// Removes an episode: its own frames, and its entry from every frame it served.
+    /// Best similarities are not shrunk here; the caller recomputes them where it needs them.
+    pub fn remove_episode(&mut self, slot: Slot) {
+        let s = slot as usize;
+        if s >= self.frames.len() {
+            return;
+        }
+        self.frames[s].clear();
+        self.best_band[s].clear();
+        self.best_any[s].clear();
+        self.live[s] = false;
+        for frames in &mut self.frames {
+            for m in frames.iter_mut() {
+                m.retain(|x| x.episode != slot);
+            }
+        }
+    }
+
+    /// The kept representatives of frame `k` of episode `slot`.
+    pub fn matches(&self, slot: Slot, k: usize) -> &[Match] {
+        &self.frames[slot as usize][k]
+    }
+
+    /// Best in-band similarity of each frame of `slot`.
+    pub fn best_band(&self, slot: Slot) -> &[f32] {
+        &self.best_band[slot as usize]
+    }
+
+    /// Best similarity regardless of band of each frame of `slot`.
+    pub fn best_any(&self, slot: Slot) -> &[f32] {
+        &self.best_any[slot as usize]
+    }
+
+    /// Slots of stored episodes, ascending.
+    pub fn slots(&self) -> impl Iterator<Item = Slot> + '_ {
+        self.live
+            .iter()
+            .enumerate()
+            .filter(|(_, &l)| l)
+            .map(|(s, _)| s as Slot)
+    }
+}
+
+/// The matches a frame uses: all of them, or with a cap the `m` most similar (ties: the
+/// earlier-ingested episode, i.e. smaller `rank`). Returned in a deterministic order.
+pub fn used_matches(
+    matches: &[Match],
+    top_m: Option<usize>,
+    rank: impl Fn(Slot) -> u64,
+) -> Vec<Match> {
+    let mut used = matches.to_vec();
+    used.sort_by(|x, y| {
+        y.sim
+            .total_cmp(&x.sim)
+            .then_with(|| rank(x.episode).cmp(&rank(y.episode)))
+    });
+    if let Some(m) = top_m {
+        used.truncate(m);
+    }
+    used
+}
+
+/// Corrected progress of a frame: the mean time label of its used matches, or its own time
+/// label when it has none (SPEC §2). `g_of(slot, k)` gives a match's time label.
+pub fn corrected(own_g: f64, used: &[Match], g_of: impl Fn(Slot, u32) -> f64) -> f64 {
+    if used.is_empty() {
+        own_g
+    } else {
+        used.iter().map(|m| g_of(m.episode, m.k)).sum::<f64>() / used.len() as f64
+    }
+}

@@ -1,0 +1,315 @@
+//! The UR-VC math, pure and synchronous: nothing here knows of files, HTTP or threads.
+//!
+//! - [`exact`]: matching two episodes in both directions by blocked GEMM (the reference).
+//! - [`matches`]: per-frame match state that grows and shrinks by whole episodes.
+//! - [`advantage`]: horizon advantage and the top-`q` positive labels.
+//! - [`metrics`]: SPEC §3's metrics and the ground-truth measures.
+//! - [`scaling`]: the scaling study over seeded random subsets.
+//!
+//! [`correct_corpus`] is the batch entry point; the service reaches the same labels one
+//! episode at a time through [`exact::match_pair`] and [`matches::MatchState`].
+
+pub mod advantage;
+pub mod exact;
+pub mod matches;
+pub mod metrics;
+pub mod scaling;
+
+use std::collections::HashMap;
+
+use crate::model::{Episode, Labels, Params};
+use exact::{match_pair, EpisodeView, PairScratch};
+use matches::{corrected, used_matches, MatchState, Slot};
+use metrics::TaskStats;
+
+/// Why a corpus cannot be corrected.
+#[derive(Debug, thiserror::Error)]
+pub enum CorrectError {
+    #[error("invalid parameter: {0}")]
+    Params(String),
+    #[error("task {task:?} mixes embedding dimensions: episode {episode:?} has {found}, expected {expected}")]
+    Dimension {
+        task: String,
+        episode: String,
+        expected: usize,
+        found: usize,
+    },
+}
+
+/// What the engine did, for throughput accounting.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Work {
+    pub episode_pairs: u64,
+    /// In-band frame pairs `{i, j}` of different episodes, each counted once (one product
+    /// serves both directions).
+    pub band_pairs: u64,
+    /// Similarities the GEMMs computed (band plus tile overhang, or everything with `any`).
+    pub computed_pairs: u64,
+}
+
+/// The corrected results of one task.
+#[derive(Debug, Clone)]
+pub struct TaskResult {
+    pub task: String,
+    /// Labels of the task's episodes in ingest order.
+    pub labels: Vec<Labels>,
+    pub stats: TaskStats,
+    pub work: Work,
+}
+
+/// The corrected results of a corpus: one entry per task, in order of first appearance.
+#[derive(Debug, Clone)]
+pub struct CorpusResult {
+    pub tasks: Vec<TaskResult>,
+}
+
+impl CorpusResult {
+    /// All labels in the order the episodes were given.
+    pub fn labels_in_input_order(&self, episodes: &[Episode]) -> Vec<&Labels> {
+        let by_id: HashMap<&str, &Labels> = self
+            .tasks
+            .iter()
+            .flat_map(|t| t.labels.iter())
+            .map(|l| (l.episode_id.as_str(), l))
+            .collect();
+        episodes
+            .iter()
+            .filter_map(|e| by_id.get(e.id.as_str()).copied())
+            .collect()
+    }
+}
+
+/// Options of a batch run beyond the SPEC parameters.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RunOptions {
+    /// Compute the band-free best similarity too (`coverage_any`); costs the full product.
+    pub coverage_any: bool,
+    /// Corpus version written into labels and stats.
+    pub corpus_version: u64,
+    /// Worker threads for the pair products (0 or 1: this thread only).
+    pub threads: usize,
+}
+
+/// Corrects every task of a corpus. Episodes are in ingest order. `progress(done, total)` is
+/// called after each episode pair.
+pub fn correct_corpus(
+    episodes: &[Episode],
+    params: &Params,
+    opts: RunOptions,
+    progress: &mut dyn FnMut(u64, u64),
+) -> Result<CorpusResult, CorrectError> {
+    params.validate().map_err(CorrectError::Params)?;
+    let mut order: Vec<&str> = Vec::new();
+    let mut by_task: HashMap<&str, Vec<&Episode>> = HashMap::new();
+    for e in episodes {
+        let list = by_task.entry(e.task.as_str()).or_insert_with(|| {
+            order.push(e.task.as_str());
+            Vec::new()
+        });
+        if let Some(first) = list.first() {
+            if first.dim != e.dim {
+                return Err(CorrectError::Dimension {
+                    task: e.task.clone(),
+                    episode: e.id.clone(),
+                    expected: first.dim,
+                    found: e.dim,
+                });
+            }
+        }
+        list.push(e);
+    }
+    let total: u64 = by_task.values().map(|v| pairs(v.len())).sum();
+    let mut done = 0u64;
+    let mut tasks = Vec::with_capacity(order.len());
+    for task in order {
+        let eps = &by_task[task];
+        tasks.push(correct_task(task, eps, params, opts, &mut |d| {
+            progress(done + d, total)
+        }));
+        done += pairs(eps.len());
+    }
+    Ok(CorpusResult { tasks })
+}
+
+fn pairs(n: usize) -> u64 {
+    (n as u64) * (n as u64).saturating_sub(1) / 2
+}
+
+/// Corrects one task's episodes (all of one dimension, in ingest order).
+pub fn correct_task(
+    task: &str,
+    episodes: &[&Episode],
+    params: &Params,
+    opts: RunOptions,
+    progress: &mut dyn FnMut(u64),
+) -> TaskResult {
+    let g: Vec<Vec<f64>> = episodes.iter().map(|e| e.time_labels()).collect();
+    let views: Vec<EpisodeView<'_>> = episodes
+        .iter()
+        .zip(&g)
+        .map(|(e, g)| EpisodeView {
+            embeddings: &e.embeddings,
+            g,
+            dim: e.dim,
+        })
+        .collect();
+    let mut state = MatchState::default();
+    for (s, v) in views.iter().enumerate() {
+        state.insert_episode(s as Slot, v.len());
+    }
+    let mut work = Work::default();
+    let mut done = 0u64;
+    let n = views.len();
+    let total = pairs(n) as usize;
+    let pair_list: Vec<(usize, usize)> = (0..n)
+        .flat_map(|a| (a + 1..n).map(move |b| (a, b)))
+        .collect();
+    let pair_at = |k: usize| pair_list[k];
+    let (tau, rho, any, exact) = (
+        params.tau,
+        params.rho,
+        opts.coverage_any,
+        params.top_m.is_some(),
+    );
+    let mut record = |a: usize, b: usize, pair: &exact::PairMatches| {
+        work.episode_pairs += 1;
+        work.band_pairs += pair.band_pairs;
+        work.computed_pairs += pair.computed_pairs;
+        state.add_pair(a as Slot, b as Slot, pair);
+        done += 1;
+        progress(done);
+    };
+    let threads = opts.threads.clamp(1, total.max(1));
+    if threads == 1 {
+        let mut scratch = PairScratch::default();
+        for k in 0..total {
+            let (a, b) = pair_at(k);
+            let pair = match_pair(views[a], views[b], tau, rho, any, exact, &mut scratch);
+            record(a, b, &pair);
+        }
+    } else {
+        // Workers take pairs from a shared counter; this thread folds results into the state.
+        // The order results arrive in does not matter: a frame's matches are sorted before use
+        // and best similarities are maxima.
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let (tx, rx) = std::sync::mpsc::sync_channel(4 * threads);
+        std::thread::scope(|s| {
+            for _ in 0..threads {
+                let tx = tx.clone();
+                let (next, views, pair_at) = (&next, &views, &pair_at);
+                s.spawn(move || {
+                    let mut scratch = PairScratch::default();
+                    loop {
+                        let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        if k >= total {
+                            break;
+                        }
+                        let (a, b) = pair_at(k);
+                        let pair =
+                            match_pair(views[a], views[b], tau, rho, any, exact, &mut scratch);
+                        if tx.send((a, b, pair)).is_err() {
+                            break;
+                        }
+                    }
+                });
+            }
+            drop(tx);
+            for (a, b, pair) in rx {
+                record(a, b, &pair);
+            }
+        });
+    }
+    let slots: Vec<Slot> = (0..views.len() as Slot).collect();
+    let results = label_episodes(&state, &slots, &g, params, u64::from);
+    let labels: Vec<Labels> = episodes
+        .iter()
+        .zip(results)
+        .map(|(e, r)| Labels {
+            episode_id: e.id.clone(),
+            task: task.to_string(),
+            corpus_version: opts.corpus_version,
+            frame_index: e.frame_index.clone(),
+            g: r.g,
+            corrected: r.corrected,
+            advantage: r.advantage,
+            positive: r.positive,
+            num_matches: r.num_matches,
+        })
+        .collect();
+    let metric_views: Vec<metrics::EpisodeView<'_>> = labels
+        .iter()
+        .zip(episodes)
+        .enumerate()
+        .map(|(s, (l, e))| metrics::EpisodeView {
+            g: &l.g,
+            corrected: &l.corrected,
+            advantage: &l.advantage,
+            num_matches: &l.num_matches,
+            best_band: state.best_band(s as Slot),
+            best_any: opts.coverage_any.then(|| state.best_any(s as Slot)),
+            progress_true: e.progress_true.as_deref(),
+        })
+        .collect();
+    let stats = metrics::task_stats(task, &metric_views, params, opts.corpus_version);
+    TaskResult {
+        task: task.to_string(),
+        labels,
+        stats,
+        work,
+    }
+}
+
+/// The derived labels of one episode, before they are given an id and a version.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeLabels {
+    pub g: Vec<f64>,
+    pub corrected: Vec<f64>,
+    pub advantage: Vec<f64>,
+    pub positive: Vec<bool>,
+    pub num_matches: Vec<u32>,
+}
+
+/// Labels every episode of a task from its match state: corrected progress (with the cap),
+/// advantages, and the task-wide positive ranking. `slots` are in ingest order, `g[i]` is the
+/// time labels of `slots[i]`, and `rank(slot)` its ingest position (the cap's tie order).
+pub fn label_episodes(
+    state: &MatchState,
+    slots: &[Slot],
+    g: &[Vec<f64>],
+    params: &Params,
+    rank: impl Fn(Slot) -> u64 + Copy,
+) -> Vec<EpisodeLabels> {
+    let max_slot = slots.iter().copied().max().map_or(0, |s| s as usize + 1);
+    let mut pos = vec![usize::MAX; max_slot];
+    for (i, &s) in slots.iter().enumerate() {
+        pos[s as usize] = i;
+    }
+    let g_of = |s: Slot, k: u32| g[pos[s as usize]][k as usize];
+    let mut out: Vec<EpisodeLabels> = slots
+        .iter()
+        .zip(g)
+        .map(|(&s, gs)| {
+            let mut c = Vec::with_capacity(gs.len());
+            let mut nm = Vec::with_capacity(gs.len());
+            for (k, &gk) in gs.iter().enumerate() {
+                let used = used_matches(state.matches(s, k), params.top_m, rank);
+                c.push(corrected(gk, &used, g_of));
+                nm.push(used.len() as u32);
+            }
+            let r = advantage::advantage(&c, params.horizon);
+            EpisodeLabels {
+                g: gs.clone(),
+                corrected: c,
+                advantage: r,
+                positive: Vec::new(),
+                num_matches: nm,
+            }
+        })
+        .collect();
+    let adv: Vec<&[f64]> = out.iter().map(|e| e.advantage.as_slice()).collect();
+    let positive = advantage::positive_labels(&adv, params.positive_frac);
+    for (e, p) in out.iter_mut().zip(positive) {
+        e.positive = p;
+    }
+    out
+}

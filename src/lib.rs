@@ -1,0 +1,27 @@
+//! urvc — Unsupervised Robotic Value Correction.
+//!
+//! Robot demonstrations are labelled with normalized time `g = t/T`, which cannot show a slip
+//! and bakes each operator's speed into the label. UR-VC corrects it without training: each
+//! frame's corrected progress is the mean time label of its most similar frames in the other
+//! episodes of its task, within a band of normalized time and above a similarity threshold.
+//! `../shared/SPEC.md` (mirrored in `README.md`) is the contract.
+//!
+//! # Layout
+//!
+//! - [`model`]: plain data — episodes as they arrive (JSON Lines) and validated, parameters,
+//!   labels — and the validation whose errors name the episode, field and frame.
+//! - [`correct`]: the UR-VC math, pure and synchronous: the exact engine (blocked faer GEMM
+//!   over pairs of episodes), the per-frame match state that grows and shrinks episode by
+//!   episode, advantages and positive labels, metrics, and the scaling study.
+//! - [`synth`]: seeded synthetic corpora with known ground-truth progress, for tests, the
+//!   demo and benchmarks.
+//! - [`bench`]: the measurements behind `urvc bench …` (throughput as ratios against a
+//!   baseline run in the same process).
+//!
+//! The binary (`src/main.rs`) is the command line; it is the only place that prints, reads
+//! files or turns errors into exit codes.
+
+pub mod bench;
+pub mod correct;
+pub mod model;
+pub mod synth;

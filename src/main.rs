@@ -1,0 +1,525 @@
+//! The `urvc` command line: the only place that reads files, prints, and picks exit codes.
+//! Bad input exits with status 2 and one line naming the culprit; other failures exit 1.
+
+use std::fs::File;
+use std::io::{self, BufRead, BufReader, BufWriter, IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use urvc::bench::{bench_exact, ExactBenchConfig};
+use urvc::correct::scaling::scaling_study;
+use urvc::correct::{correct_corpus, CorrectError, RunOptions};
+use urvc::model::{read_jsonl, Episode, Params, ReadError};
+use urvc::synth::{generate, SynthConfig};
+
+#[derive(Parser)]
+#[command(
+    name = "urvc",
+    version,
+    about = "Unsupervised Robotic Value Correction: corrects time-derived progress labels of robot demonstrations",
+    long_about = "Unsupervised Robotic Value Correction.\n\nEach frame's corrected progress is the mean time label of its most similar frames in the other episodes of its task, within a band of normalized time and above a similarity threshold. Input is JSON Lines, one episode per line (see README). Use `-` for stdin/stdout."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Correct a corpus and write per-episode labels as JSON Lines.
+    Correct {
+        #[command(flatten)]
+        io: InputArg,
+        /// Where to write the labels (JSON Lines, one episode per line; `-` for stdout).
+        #[arg(long, short)]
+        output: PathBuf,
+        #[command(flatten)]
+        engine: EngineArgs,
+    },
+    /// Print the stats of each task (JSON, one object per task per line).
+    Stats {
+        #[command(flatten)]
+        io: InputArg,
+        #[command(flatten)]
+        engine: EngineArgs,
+        /// Only this task.
+        #[arg(long)]
+        task: Option<String>,
+        /// Indent the JSON.
+        #[arg(long)]
+        pretty: bool,
+    },
+    /// The scaling study: coverage and roughness over seeded random subsets of each size.
+    Scaling {
+        #[command(flatten)]
+        io: InputArg,
+        /// Subset sizes (episodes), comma-separated; sizes above a task's count are skipped.
+        #[arg(long, value_delimiter = ',', default_value = "25,50,100")]
+        sizes: Vec<usize>,
+        /// Random subsets per size.
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        /// Seed of the subset draws.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// What to print: a table, the JSON rows, or the table followed by one JSON line.
+        #[arg(long, value_enum, default_value_t = Format::Both)]
+        format: Format,
+        #[command(flatten)]
+        engine: EngineArgs,
+    },
+    /// Write a synthetic corpus with known progress (see `urvc::synth` for the model).
+    Synth(SynthArgs),
+    /// Benchmarks; each reports its speed as a ratio against a baseline in the same run.
+    Bench {
+        #[command(subcommand)]
+        which: BenchCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// The exact engine's GFLOP/s against a plain faer GEMM, and against the O(N²) loop.
+    Exact {
+        #[arg(long, default_value_t = 150)]
+        episodes: usize,
+        #[arg(long, default_value_t = 300)]
+        frames: usize,
+        #[arg(long, default_value_t = 768)]
+        dim: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Episodes in the subset the O(N²) loop is timed on (then scaled).
+        #[arg(long, default_value_t = 10)]
+        naive_episodes: usize,
+        /// Threads of the second, threaded run (and of its GEMM baseline).
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Format {
+    Table,
+    Json,
+    Both,
+}
+
+#[derive(Args)]
+struct InputArg {
+    /// Episodes as JSON Lines (`-` for stdin).
+    #[arg(long, short)]
+    input: PathBuf,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum Engine {
+    /// Every in-band pair by blocked matrix products: the reference.
+    Exact,
+}
+
+#[derive(Args)]
+struct EngineArgs {
+    /// Band τ: candidates lie within this distance in normalized time.
+    #[arg(long, default_value_t = 0.3)]
+    tau: f64,
+    /// Threshold ρ: a representative counts only if its cosine similarity is at least this.
+    #[arg(long, default_value_t = 0.90)]
+    rho: f64,
+    /// Cap m: use at most the m most similar matches per frame [default: uncapped].
+    #[arg(long)]
+    top_m: Option<usize>,
+    /// Horizon fraction h: the advantage looks max(1, round(h·n)) frames ahead.
+    #[arg(long, default_value_t = 0.05)]
+    horizon: f64,
+    /// Share q of a task's frames labelled `advantage: positive`.
+    #[arg(long, default_value_t = 0.2)]
+    positive_frac: f64,
+    /// Matching engine.
+    #[arg(long, value_enum, default_value_t = Engine::Exact)]
+    engine: Engine,
+    /// Worker threads for the similarity products [default: the machine's cores].
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+impl EngineArgs {
+    fn params(&self) -> Result<Params> {
+        let p = Params {
+            tau: self.tau,
+            rho: self.rho,
+            top_m: self.top_m,
+            horizon: self.horizon,
+            positive_frac: self.positive_frac,
+        };
+        p.validate().map_err(BadInput)?;
+        let Engine::Exact = self.engine;
+        Ok(p)
+    }
+
+    fn threads(&self) -> usize {
+        self.threads.unwrap_or_else(|| {
+            std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+        })
+    }
+}
+
+#[derive(Args)]
+struct SynthArgs {
+    /// Where to write the corpus (`-` for stdout).
+    #[arg(long, short)]
+    output: PathBuf,
+    /// Number of episodes.
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    /// Mean stored frames per episode at nominal speed.
+    #[arg(long, default_value_t = 150)]
+    frames: usize,
+    /// Embedding dimension.
+    #[arg(long, default_value_t = 768)]
+    dim: usize,
+    /// Seed; the same flags and seed give the same file.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Task name of every episode.
+    #[arg(long, default_value = "default")]
+    task: String,
+    /// Speed varies in [1−j, 1+j]; 0 makes every episode the same length.
+    #[arg(long, default_value_t = 0.3)]
+    speed_jitter: f64,
+    /// Expected slips (progress drops) per episode; 0 with --stall-rate 0 makes time a good proxy.
+    #[arg(long, default_value_t = 0.8)]
+    slip_rate: f64,
+    /// Mean slip size in progress units.
+    #[arg(long, default_value_t = 0.15)]
+    slip_size: f64,
+    /// Expected stalls (flat progress) per episode.
+    #[arg(long, default_value_t = 0.8)]
+    stall_rate: f64,
+    /// Mean stall length as a share of the episode.
+    #[arg(long, default_value_t = 0.08)]
+    stall_len: f64,
+    /// Weight of the progress-driven part of the embedding; 0 makes embeddings uninformative.
+    #[arg(long, default_value_t = 1.0)]
+    progress_weight: f64,
+    /// Scale of the per-episode appearance offset.
+    #[arg(long, default_value_t = 0.25)]
+    appearance: f64,
+    /// Scale of per-frame noise.
+    #[arg(long, default_value_t = 0.15)]
+    noise: f64,
+    /// Keep every s-th recorded frame (frame_index/num_frames then describe the recording).
+    #[arg(long, default_value_t = 1)]
+    frame_step: usize,
+    /// Leave out progress_true.
+    #[arg(long)]
+    no_truth: bool,
+}
+
+/// An error in what the user gave: exit status 2.
+#[derive(Debug)]
+struct BadInput(String);
+
+impl std::fmt::Display for BadInput {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for BadInput {}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_writer(io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .init();
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            let bad = e.downcast_ref::<BadInput>().is_some();
+            eprintln!("urvc: error: {e:#}");
+            ExitCode::from(if bad { 2 } else { 1 })
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Correct { io, output, engine } => {
+            let params = engine.params()?;
+            let episodes = load(&io.input)?;
+            let res = correct(&episodes, &params, false, engine.threads())?;
+            write_lines(&output, |w| {
+                for l in res.labels_in_input_order(&episodes) {
+                    serde_json::to_writer(&mut *w, l)?;
+                    w.write_all(b"\n")?;
+                }
+                Ok(())
+            })
+        }
+        Command::Stats {
+            io,
+            engine,
+            task,
+            pretty,
+        } => {
+            let params = engine.params()?;
+            let mut episodes = load(&io.input)?;
+            if let Some(t) = &task {
+                episodes.retain(|e| &e.task == t);
+                if episodes.is_empty() {
+                    return Err(BadInput(format!("no episode of task {t:?} in the input")).into());
+                }
+            }
+            let res = correct(&episodes, &params, true, engine.threads())?;
+            write_lines(Path::new("-"), |w| {
+                for t in &res.tasks {
+                    if pretty {
+                        serde_json::to_writer_pretty(&mut *w, &t.stats)?;
+                    } else {
+                        serde_json::to_writer(&mut *w, &t.stats)?;
+                    }
+                    w.write_all(b"\n")?;
+                }
+                Ok(())
+            })
+        }
+        Command::Scaling {
+            io,
+            sizes,
+            repeats,
+            seed,
+            format,
+            engine,
+        } => {
+            let params = engine.params()?;
+            let episodes = load(&io.input)?;
+            let mut tasks: Vec<&str> = Vec::new();
+            for e in &episodes {
+                if !tasks.contains(&e.task.as_str()) {
+                    tasks.push(&e.task);
+                }
+            }
+            let mut rows = Vec::new();
+            for t in tasks {
+                let eps: Vec<&Episode> = episodes.iter().filter(|e| e.task == t).collect();
+                rows.extend(scaling_study(
+                    t,
+                    &eps,
+                    &sizes,
+                    repeats,
+                    seed,
+                    &params,
+                    engine.threads(),
+                ));
+            }
+            if rows.is_empty() {
+                return Err(BadInput(format!(
+                    "no --sizes value fits: the input has {} episodes",
+                    episodes.len()
+                ))
+                .into());
+            }
+            write_lines(Path::new("-"), |w| {
+                if matches!(format, Format::Table | Format::Both) {
+                    writeln!(
+                        w,
+                        "{:<16} {:>6} {:>7} {:>22} {:>22} {:>22}",
+                        "task",
+                        "size",
+                        "repeats",
+                        format!("coverage_band@{}", rows[0].coverage_at),
+                        format!("coverage_any@{}", rows[0].coverage_at),
+                        "roughness"
+                    )?;
+                    for r in &rows {
+                        writeln!(
+                            w,
+                            "{:<16} {:>6} {:>7} {:>13.4} ± {:<6.4} {:>13.4} ± {:<6.4} {:>13.5} ± {:<6.5}",
+                            r.task,
+                            r.size,
+                            r.repeats,
+                            r.coverage_band_mean,
+                            r.coverage_band_std,
+                            r.coverage_any_mean,
+                            r.coverage_any_std,
+                            r.roughness_mean,
+                            r.roughness_std
+                        )?;
+                    }
+                }
+                if matches!(format, Format::Json | Format::Both) {
+                    serde_json::to_writer(&mut *w, &rows)?;
+                    w.write_all(b"\n")?;
+                }
+                Ok(())
+            })
+        }
+        Command::Synth(a) => {
+            let cfg = SynthConfig {
+                episodes: a.episodes,
+                frames: a.frames,
+                dim: a.dim,
+                seed: a.seed,
+                task: a.task,
+                speed_jitter: a.speed_jitter,
+                slip_rate: a.slip_rate,
+                slip_size: a.slip_size,
+                stall_rate: a.stall_rate,
+                stall_len: a.stall_len,
+                progress_weight: a.progress_weight,
+                appearance: a.appearance,
+                noise: a.noise,
+                frame_step: a.frame_step,
+                with_truth: !a.no_truth,
+            };
+            if cfg.dim == 0 || cfg.frames == 0 {
+                return Err(BadInput("--dim and --frames must be at least 1".into()).into());
+            }
+            let records = generate(&cfg);
+            write_lines(&a.output, |w| {
+                for r in &records {
+                    serde_json::to_writer(&mut *w, r)?;
+                    w.write_all(b"\n")?;
+                }
+                Ok(())
+            })
+        }
+        Command::Bench {
+            which:
+                BenchCommand::Exact {
+                    episodes,
+                    frames,
+                    dim,
+                    seed,
+                    naive_episodes,
+                    threads,
+                },
+        } => {
+            let cfg = ExactBenchConfig {
+                episodes,
+                frames,
+                dim,
+                seed,
+                naive_episodes,
+                params: Params::default(),
+                threads,
+            };
+            eprintln!("bench exact: {episodes} episodes × {frames} frames × {dim}-d …");
+            let r = bench_exact(&cfg);
+            println!("{}", serde_json::to_string_pretty(&r)?);
+            eprintln!(
+                "1 thread: correction {:.1} GFLOP/s (in-band only) vs plain GEMM {:.1} GFLOP/s: ratio {:.2}; {:.0}× faster than the O(N²) loop",
+                r.correction_gflops, r.gemm_gflops, r.ratio, r.speedup_over_naive
+            );
+            eprintln!(
+                "{} threads: correction {:.1} GFLOP/s vs plain GEMM {:.1} GFLOP/s: ratio {:.2} (labels identical: {})",
+                r.threads, r.threaded_gflops, r.gemm_threaded_gflops, r.threaded_ratio, r.threaded_labels_identical
+            );
+            Ok(())
+        }
+    }
+}
+
+fn correct(
+    episodes: &[Episode],
+    params: &Params,
+    coverage_any: bool,
+    threads: usize,
+) -> Result<urvc::correct::CorpusResult> {
+    let total: u64 = {
+        let mut per: std::collections::HashMap<&str, u64> = Default::default();
+        for e in episodes {
+            *per.entry(&e.task).or_default() += 1;
+        }
+        per.values().map(|n| n * n.saturating_sub(1) / 2).sum()
+    };
+    let bar = ProgressBar::new(total).with_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} episode pairs, eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_message("correcting");
+    let opts = RunOptions {
+        coverage_any,
+        corpus_version: 0,
+        threads,
+    };
+    let res = correct_corpus(episodes, params, opts, &mut |d, _| {
+        if d % 64 == 0 {
+            bar.set_position(d);
+        }
+    });
+    bar.finish_and_clear();
+    res.map_err(|e| match e {
+        CorrectError::Params(m) => BadInput(m).into(),
+        other => BadInput(other.to_string()).into(),
+    })
+}
+
+fn load(path: &Path) -> Result<Vec<Episode>> {
+    let reader: Box<dyn BufRead> = if path == Path::new("-") {
+        if io::stdin().is_terminal() {
+            eprintln!("urvc: reading episodes from stdin…");
+        }
+        Box::new(BufReader::new(io::stdin().lock()))
+    } else {
+        let f = File::open(path)
+            .map_err(|e| BadInput(format!("cannot open --input {}: {e}", path.display())))?;
+        Box::new(BufReader::with_capacity(1 << 20, f))
+    };
+    let episodes = read_jsonl(reader).map_err(|e| match e {
+        ReadError::Input(e) => BadInput(format!("{}: {e}", path.display())),
+        ReadError::Io(line, e) => BadInput(format!("{}: line {line}: {e}", path.display())),
+    })?;
+    if episodes.is_empty() {
+        return Err(BadInput(format!("{}: no episodes in the input", path.display())).into());
+    }
+    Ok(episodes)
+}
+
+/// Writes to stdout (`-`) or atomically to a file: a temporary file renamed into place, so a
+/// failed run never leaves a half-written output behind.
+fn write_lines(path: &Path, body: impl FnOnce(&mut dyn Write) -> Result<()>) -> Result<()> {
+    if path == Path::new("-") {
+        let stdout = io::stdout();
+        let mut w = BufWriter::new(stdout.lock());
+        body(&mut w)?;
+        return match w.flush() {
+            Err(e) if e.kind() == io::ErrorKind::BrokenPipe => Ok(()),
+            other => other.context("writing to stdout"),
+        };
+    }
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .ok_or_else(|| BadInput(format!("--output {} is not a file path", path.display())))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
+    let f = File::create(&tmp)
+        .map_err(|e| BadInput(format!("cannot create --output {}: {e}", path.display())))?;
+    let mut w = BufWriter::with_capacity(1 << 20, f);
+    let written = body(&mut w).and_then(|()| {
+        let f = w.into_inner().map_err(|e| e.into_error())?;
+        f.sync_all()?;
+        Ok(())
+    });
+    if let Err(e) = written {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e.context(format!("writing {}", path.display())));
+    }
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))
+}
