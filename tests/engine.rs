@@ -4,7 +4,7 @@ mod common;
 
 use common::{episode, oracle, random_corpus, with_task};
 use urvc::correct::advantage::{advantage, positive_labels};
-use urvc::correct::exact::{match_pair, EpisodeView, PairScratch};
+use urvc::correct::exact::{match_pair, EpisodeView, MatchParams, PairScratch};
 use urvc::correct::matches::{MatchState, Slot};
 use urvc::correct::{correct_corpus, label_episodes, CorpusResult, RunOptions};
 use urvc::model::{Episode, Labels, Params};
@@ -107,7 +107,7 @@ fn ties_prefer_nearer_time_then_smaller_frame() {
     let q = vec![1.0, 0.0, 0.0];
     let other = vec![0.0, 1.0, 0.0];
     let a = episode("a", std::slice::from_ref(&q), &[0], 2); // g = 0.5
-                                                 // Equal similarity at g = .25 and .75 (equal |Δg|): the smaller frame, g = .25, wins.
+                                                             // Equal similarity at g = .25 and .75 (equal |Δg|): the smaller frame, g = .25, wins.
     let b = episode(
         "b",
         &[q.clone(), other.clone(), q.clone(), other.clone()],
@@ -418,19 +418,12 @@ fn match_state_grows_and_shrinks_to_the_batch_answer() {
             .collect();
         let mut state = MatchState::default();
         let mut scratch = PairScratch::default();
+        let mp = MatchParams::for_params(&p, false);
         // Ingest one by one: each new episode against every stored one.
         for n in 0..corpus.len() {
             state.insert_episode(n as Slot, corpus[n].len());
             for old in 0..n {
-                let pair = match_pair(
-                    views[old],
-                    views[n],
-                    p.tau,
-                    p.rho,
-                    false,
-                    cap.is_some(),
-                    &mut scratch,
-                );
+                let pair = match_pair(views[old], views[n], &mp, &mut scratch);
                 state.add_pair(old as Slot, n as Slot, &pair);
             }
         }

@@ -126,19 +126,47 @@ pub fn band_range(g: &[f64], c: f64, tau: f64) -> (usize, usize) {
     (lo, hi)
 }
 
-/// Matches episodes `a` and `b` (which must differ) in both directions.
-///
-/// With `any`, the whole `a × b` product is computed so that each frame's best similarity
-/// regardless of the band is reported too (the `coverage_any` metric); otherwise only the band.
+/// How [`match_pair`] matches.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MatchParams {
+    /// Band `τ`.
+    pub tau: f64,
+    /// Representatives at least this similar are returned. At most `ρ`, so that coverage at
+    /// thresholds below `ρ` can be read off the kept matches, and shrinks exactly on deletion.
+    pub keep: f64,
+    /// The threshold labels use (`ρ`): a score near it is always taken in f64.
+    pub rho: f64,
+    /// Compute the whole `a × b` product, so that each frame's best similarity regardless of
+    /// the band is reported too (the `coverage_any` metric).
+    pub coverage_any: bool,
+    /// Score every representative in f64 (needed when a cap compares scores across episodes).
+    pub exact_scores: bool,
+}
+
+impl MatchParams {
+    /// The matching that `params` calls for: keep down to `min(ρ, 0.90)`, the lowest
+    /// coverage threshold; exact scores when a cap is set.
+    pub fn for_params(params: &crate::model::Params, coverage_any: bool) -> Self {
+        MatchParams {
+            tau: params.tau,
+            keep: params.rho.min(super::metrics::COVERAGE_AT[0]),
+            rho: params.rho,
+            coverage_any,
+            exact_scores: params.top_m.is_some(),
+        }
+    }
+}
+
+/// Matches episodes `a` and `b` (which must differ) in both directions. Call it with the
+/// earlier-ingested episode as `a`: the f32 products then come out bit for bit the same in
+/// the batch and the incremental paths.
 pub fn match_pair(
     a: EpisodeView<'_>,
     b: EpisodeView<'_>,
-    tau: f64,
-    rho: f64,
-    any: bool,
-    exact_scores: bool,
+    mp: &MatchParams,
     scratch: &mut PairScratch,
 ) -> PairMatches {
+    let (tau, any) = (mp.tau, mp.coverage_any);
     let (na, nb) = (a.len(), b.len());
     debug_assert_eq!(a.dim, b.dim);
     let mut out = PairMatches {
@@ -210,8 +238,9 @@ pub fn match_pair(
         a,
         b,
         tau,
-        rho,
-        exact_scores,
+        keep: mp.keep,
+        rho: mp.rho,
+        exact_scores: mp.exact_scores,
     };
     // Compiled for the CPU's vector width at run time (AVX2 / AVX-512 where present).
     pulp::Arch::new().dispatch(SweepOp {
@@ -245,6 +274,7 @@ struct Sweep<'v> {
     a: EpisodeView<'v>,
     b: EpisodeView<'v>,
     tau: f64,
+    keep: f64,
     rho: f64,
     exact_scores: bool,
 }
@@ -270,10 +300,10 @@ impl Sweep<'_> {
     #[inline(always)]
     fn run(&self, scratch: &mut PairScratch, out: &mut PairMatches) {
         let sims = &scratch.sims;
-        let (a, b, tau, rho) = (self.a, self.b, self.tau, self.rho);
+        let (a, b, tau, keep) = (self.a, self.b, self.tau, self.keep);
         let (na, nb) = (a.len(), b.len());
         let margin = nomination_margin(a.dim);
-        let floor = (rho as f32) - margin;
+        let floor = (keep as f32) - margin;
 
         // One sweep over the band, column by column (contiguous in `sims`): each column's
         // best, and a running best two per row. A representative is scored alone when no other
@@ -320,7 +350,7 @@ impl Sweep<'_> {
                     self.single(q, a.row(arg), arg, m1, margin)
                 } else {
                     let nominees = (lo..hi).filter(|&i| sims[j * na + i] >= m1 - margin);
-                    choose(nominees, |i| (q, a.row(i), a.g[i] - b.g[j]), rho)
+                    choose(nominees, |i| (q, a.row(i), a.g[i] - b.g[j]), keep)
                 };
             }
         }
@@ -335,25 +365,24 @@ impl Sweep<'_> {
                 } else {
                     let (lo, hi) = (scratch.lo[i], scratch.hi[i]);
                     let nominees = (lo..hi).filter(|&j| sims[j * na + i] >= m1 - margin);
-                    choose(nominees, |j| (q, b.row(j), b.g[j] - a.g[i]), rho)
+                    choose(nominees, |j| (q, b.row(j), b.g[j] - a.g[i]), keep)
                 };
             }
         }
     }
 
-    /// Scores the unambiguous representative `k` (runner-up further than the margin below).
-    /// Its f32 score is exact enough to decide `ρ` unless it lies within the margin of `ρ`;
-    /// with a cap the f64 score is always taken, because the cap compares scores across
-    /// episodes.
+    /// Scores the unambiguous representative `k` (no other candidate within the margin).
+    /// Its f32 score decides the keep and `ρ` thresholds exactly unless it lies within the
+    /// margin of one of them; with a cap the f64 score is always taken, because the cap
+    /// compares scores across episodes.
     #[inline(always)]
     fn single(&self, q: &[f32], c: &[f32], k: usize, f32_score: f32, margin: f32) -> Option<Rep> {
-        if !self.exact_scores && (f64::from(f32_score) - self.rho).abs() > f64::from(margin) {
-            (f64::from(f32_score) >= self.rho).then_some(Rep {
-                k: k as u32,
-                sim: f64::from(f32_score),
-            })
+        let s = f64::from(f32_score);
+        let m = f64::from(margin);
+        if !self.exact_scores && (s - self.keep).abs() > m && (s - self.rho).abs() > m {
+            keep(s, k, self.keep)
         } else {
-            keep(dot_f64(q, c), k, self.rho)
+            keep(dot_f64(q, c), k, self.keep)
         }
     }
 }

@@ -24,9 +24,8 @@ pub struct Match {
 pub struct MatchState {
     /// `frames[slot][k]`: the kept representatives of frame `k` of episode `slot`.
     frames: Vec<Vec<Vec<Match>>>,
-    /// Best in-band cross-episode f32 similarity per frame (`-inf` if none in band).
-    best_band: Vec<Vec<f32>>,
-    /// Best cross-episode f32 similarity per frame regardless of band (tracked when asked).
+    /// Best cross-episode f32 similarity per frame regardless of band (tracked when asked;
+    /// a maximum, so it does not shrink on deletion).
     best_any: Vec<Vec<f32>>,
     live: Vec<bool>,
 }
@@ -37,20 +36,18 @@ impl MatchState {
         let s = slot as usize;
         if self.frames.len() <= s {
             self.frames.resize_with(s + 1, Vec::new);
-            self.best_band.resize_with(s + 1, Vec::new);
             self.best_any.resize_with(s + 1, Vec::new);
             self.live.resize(s + 1, false);
         }
         self.frames[s] = vec![Vec::new(); n];
-        self.best_band[s] = vec![f32::NEG_INFINITY; n];
         self.best_any[s] = vec![f32::NEG_INFINITY; n];
         self.live[s] = true;
     }
 
     /// Records the outcome of matching `a` against `b` into both episodes' frames.
     pub fn add_pair(&mut self, a: Slot, b: Slot, pair: &PairMatches) {
-        self.add_direction(a, b, &pair.a_in_b, &pair.a_best_band, &pair.a_best_any);
-        self.add_direction(b, a, &pair.b_in_a, &pair.b_best_band, &pair.b_best_any);
+        self.add_direction(a, b, &pair.a_in_b, &pair.a_best_any);
+        self.add_direction(b, a, &pair.b_in_a, &pair.b_best_any);
     }
 
     fn add_direction(
@@ -58,7 +55,6 @@ impl MatchState {
         query: Slot,
         other: Slot,
         reps: &[Option<super::exact::Rep>],
-        best_band: &[f32],
         best_any: &[f32],
     ) {
         let q = query as usize;
@@ -71,23 +67,19 @@ impl MatchState {
                 });
             }
         }
-        for (dst, &s) in self.best_band[q].iter_mut().zip(best_band) {
-            *dst = dst.max(s);
-        }
         for (dst, &s) in self.best_any[q].iter_mut().zip(best_any) {
             *dst = dst.max(s);
         }
     }
 
     /// Removes an episode: its own frames, and its entry from every frame it served.
-    /// Best similarities are not shrunk here; the caller recomputes them where it needs them.
+    /// `best_any` is not shrunk: a caller that reports band-free coverage recomputes it.
     pub fn remove_episode(&mut self, slot: Slot) {
         let s = slot as usize;
         if s >= self.frames.len() {
             return;
         }
         self.frames[s].clear();
-        self.best_band[s].clear();
         self.best_any[s].clear();
         self.live[s] = false;
         for frames in &mut self.frames {
@@ -102,9 +94,13 @@ impl MatchState {
         &self.frames[slot as usize][k]
     }
 
-    /// Best in-band similarity of each frame of `slot`.
-    pub fn best_band(&self, slot: Slot) -> &[f32] {
-        &self.best_band[slot as usize]
+    /// Each frame's best kept similarity (`-inf` where nothing was kept): its best in-band
+    /// cross-episode similarity wherever that reaches the keep threshold.
+    pub fn best_kept(&self, slot: Slot) -> Vec<f64> {
+        self.frames[slot as usize]
+            .iter()
+            .map(|m| m.iter().map(|x| x.sim).fold(f64::NEG_INFINITY, f64::max))
+            .collect()
     }
 
     /// Best similarity regardless of band of each frame of `slot`.
@@ -122,14 +118,15 @@ impl MatchState {
     }
 }
 
-/// The matches a frame uses: all of them, or with a cap the `m` most similar (ties: the
-/// earlier-ingested episode, i.e. smaller `rank`). Returned in a deterministic order.
+/// The matches a frame uses: those reaching `ρ`, all of them or with a cap the `m` most
+/// similar (ties: the earlier-ingested episode, i.e. smaller `rank`), in a deterministic order.
 pub fn used_matches(
     matches: &[Match],
+    rho: f64,
     top_m: Option<usize>,
     rank: impl Fn(Slot) -> u64,
 ) -> Vec<Match> {
-    let mut used = matches.to_vec();
+    let mut used: Vec<Match> = matches.iter().filter(|m| m.sim >= rho).copied().collect();
     used.sort_by(|x, y| {
         y.sim
             .total_cmp(&x.sim)

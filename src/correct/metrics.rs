@@ -20,8 +20,9 @@ pub struct EpisodeView<'a> {
     pub corrected: &'a [f64],
     pub advantage: &'a [f64],
     pub num_matches: &'a [u32],
-    /// Best in-band cross-episode similarity per frame.
-    pub best_band: &'a [f32],
+    /// Best kept in-band cross-episode similarity per frame (`-inf` where none was kept;
+    /// kept means at least `min(ρ, 0.90)`, so every coverage threshold can be read off it).
+    pub best_kept: &'a [f64],
     /// Best cross-episode similarity per frame regardless of band, when computed.
     pub best_any: Option<&'a [f32]>,
     pub progress_true: Option<&'a [f64]>,
@@ -100,8 +101,8 @@ pub fn task_stats(
         let xf = x as f32;
         let band = episodes
             .iter()
-            .flat_map(|e| e.best_band.iter())
-            .filter(|&&s| s >= xf)
+            .flat_map(|e| e.best_kept.iter())
+            .filter(|&&s| s >= x)
             .count();
         coverage.insert(
             format!("coverage_band@{}", threshold_key(x)),

@@ -18,7 +18,7 @@ pub mod scaling;
 use std::collections::HashMap;
 
 use crate::model::{Episode, Labels, Params};
-use exact::{match_pair, EpisodeView, PairScratch};
+use exact::{match_pair, EpisodeView, MatchParams, PairScratch};
 use matches::{corrected, used_matches, MatchState, Slot};
 use metrics::TaskStats;
 
@@ -165,12 +165,7 @@ pub fn correct_task(
         .flat_map(|a| (a + 1..n).map(move |b| (a, b)))
         .collect();
     let pair_at = |k: usize| pair_list[k];
-    let (tau, rho, any, exact) = (
-        params.tau,
-        params.rho,
-        opts.coverage_any,
-        params.top_m.is_some(),
-    );
+    let mp = MatchParams::for_params(params, opts.coverage_any);
     let mut record = |a: usize, b: usize, pair: &exact::PairMatches| {
         work.episode_pairs += 1;
         work.band_pairs += pair.band_pairs;
@@ -184,7 +179,7 @@ pub fn correct_task(
         let mut scratch = PairScratch::default();
         for k in 0..total {
             let (a, b) = pair_at(k);
-            let pair = match_pair(views[a], views[b], tau, rho, any, exact, &mut scratch);
+            let pair = match_pair(views[a], views[b], &mp, &mut scratch);
             record(a, b, &pair);
         }
     } else {
@@ -196,7 +191,7 @@ pub fn correct_task(
         std::thread::scope(|s| {
             for _ in 0..threads {
                 let tx = tx.clone();
-                let (next, views, pair_at) = (&next, &views, &pair_at);
+                let (next, views, pair_at, mp) = (&next, &views, &pair_at, &mp);
                 s.spawn(move || {
                     let mut scratch = PairScratch::default();
                     loop {
@@ -205,8 +200,7 @@ pub fn correct_task(
                             break;
                         }
                         let (a, b) = pair_at(k);
-                        let pair =
-                            match_pair(views[a], views[b], tau, rho, any, exact, &mut scratch);
+                        let pair = match_pair(views[a], views[b], mp, &mut scratch);
                         if tx.send((a, b, pair)).is_err() {
                             break;
                         }
@@ -236,6 +230,9 @@ pub fn correct_task(
             num_matches: r.num_matches,
         })
         .collect();
+    let best_kept: Vec<Vec<f64>> = (0..episodes.len())
+        .map(|s| state.best_kept(s as Slot))
+        .collect();
     let metric_views: Vec<metrics::EpisodeView<'_>> = labels
         .iter()
         .zip(episodes)
@@ -245,7 +242,7 @@ pub fn correct_task(
             corrected: &l.corrected,
             advantage: &l.advantage,
             num_matches: &l.num_matches,
-            best_band: state.best_band(s as Slot),
+            best_kept: &best_kept[s],
             best_any: opts.coverage_any.then(|| state.best_any(s as Slot)),
             progress_true: e.progress_true.as_deref(),
         })
@@ -292,7 +289,7 @@ pub fn label_episodes(
             let mut c = Vec::with_capacity(gs.len());
             let mut nm = Vec::with_capacity(gs.len());
             for (k, &gk) in gs.iter().enumerate() {
-                let used = used_matches(state.matches(s, k), params.top_m, rank);
+                let used = used_matches(state.matches(s, k), params.rho, params.top_m, rank);
                 c.push(corrected(gk, &used, g_of));
                 nm.push(used.len() as u32);
             }
