@@ -18,10 +18,23 @@
 //! - [`bench`]: the measurements behind `urvc bench …` (throughput as ratios against a
 //!   baseline run in the same process).
 //!
+//! - [`config`]: the service's configuration: defaults, `config/urvc.toml`, `URVC_…` env, flags.
+//! - [`store`]: durable state — SQLite for episodes, versions and stats history, append-only
+//!   vector segments read through mmap; fsync before acknowledgement, orphans trimmed at open.
+//! - [`corpus`]: the single writer that applies ingests and deletions incrementally (equal to
+//!   the batch engine) and publishes immutable versions that readers never wait for.
+//! - [`api`]: the axum HTTP service of SPEC §5 (`urvc serve`), thin over [`corpus`].
+//! - [`bench_serve`]: `urvc bench serve`, a bounded loopback load generator.
+//!
 //! The binary (`src/main.rs`) is the command line; it is the only place that prints, reads
 //! files or turns errors into exit codes.
 
+pub mod api;
 pub mod bench;
+pub mod bench_serve;
+pub mod config;
+pub mod corpus;
 pub mod correct;
 pub mod model;
+pub mod store;
 pub mod synth;

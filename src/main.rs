@@ -74,6 +74,8 @@ enum Command {
     },
     /// Write a synthetic corpus with known progress (see `urvc::synth` for the model).
     Synth(SynthArgs),
+    /// Run the HTTP service: rigs POST episodes, training jobs GET corrected labels.
+    Serve(ServeArgs),
     /// Benchmarks; each reports its speed as a ratio against a baseline in the same run.
     Bench {
         #[command(subcommand)]
@@ -100,6 +102,48 @@ enum BenchCommand {
         #[arg(long, default_value_t = 2)]
         threads: usize,
     },
+    /// The service over loopback: POST→labels-updated latency at growing corpus sizes, and
+    /// GET labels throughput and p99 at many connections.
+    Serve(urvc::bench_serve::BenchServeArgs),
+}
+
+/// `urvc serve`: flags override the config file, which overrides the defaults (an unset
+/// flag leaves the file's or the environment's value).
+#[derive(Args)]
+struct ServeArgs {
+    /// Configuration file (TOML; see config/urvc.toml) [default: built-in defaults].
+    #[arg(long, env = "URVC_CONFIG")]
+    config: Option<PathBuf>,
+    /// Address to listen on [default: 127.0.0.1:7878].
+    #[arg(long)]
+    listen: Option<String>,
+    /// Directory of the database and vector segments [default: ./urvc-data].
+    #[arg(long)]
+    data_dir: Option<PathBuf>,
+    /// Matching engine.
+    #[arg(long, value_enum)]
+    engine: Option<Engine>,
+    /// Band τ [default: 0.3].
+    #[arg(long)]
+    tau: Option<f64>,
+    /// Threshold ρ [default: 0.90].
+    #[arg(long)]
+    rho: Option<f64>,
+    /// Cap m [default: uncapped].
+    #[arg(long)]
+    top_m: Option<usize>,
+    /// Horizon fraction h [default: 0.05].
+    #[arg(long)]
+    horizon: Option<f64>,
+    /// Positive share q [default: 0.2].
+    #[arg(long)]
+    positive_frac: Option<f64>,
+    /// Worker threads of the similarity products [default: the machine's cores].
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Seed a small synthetic corpus through the HTTP ingest path and print where to look.
+    #[arg(long)]
+    demo: bool,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -393,6 +437,31 @@ fn run(cli: Cli) -> Result<()> {
                 Ok(())
             })
         }
+        Command::Serve(a) => {
+            let flags = urvc::config::Overrides {
+                listen: a.listen,
+                data_dir: a.data_dir,
+                engine: a.engine.map(|Engine::Exact| "exact".to_string()),
+                tau: a.tau,
+                rho: a.rho,
+                top_m: a.top_m,
+                horizon: a.horizon,
+                positive_frac: a.positive_frac,
+                threads: a.threads,
+            };
+            let cfg =
+                urvc::config::Config::load(a.config.as_deref(), |k| std::env::var(k).ok(), &flags)
+                    .map_err(|e| BadInput(e.to_string()))?;
+            urvc::api::run(cfg, a.demo)?;
+            Ok(())
+        }
+        Command::Bench {
+            which: BenchCommand::Serve(args),
+        } => {
+            let report = urvc::bench_serve::run(&args)?;
+            println!("{}", serde_json::to_string_pretty(&report)?);
+            Ok(())
+        }
         Command::Bench {
             which:
                 BenchCommand::Exact {
@@ -451,6 +520,7 @@ fn correct(
         coverage_any,
         corpus_version: 0,
         threads,
+        ..RunOptions::default()
     };
     let res = correct_corpus(episodes, params, opts, &mut |d, _| {
         if d % 64 == 0 {

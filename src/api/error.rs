@@ -1,0 +1,92 @@
+//! The one error type of the HTTP layer: SPEC §5's `{"error": {"code", "message"}}` with a
+//! 4xx status (5xx only for the server's own failures), the code stable for programs and the
+//! message naming the field, frame or episode for people.
+
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+
+use crate::corpus::CorpusError;
+use crate::model::{InputError, InputErrorKind};
+
+/// A refused or failed request.
+#[derive(Debug, Clone)]
+pub struct ApiError {
+    pub status: StatusCode,
+    pub code: &'static str,
+    pub message: String,
+}
+
+/// The error code of a response, left in its extensions for the metrics middleware.
+#[derive(Debug, Clone, Copy)]
+pub struct ErrorCode(pub &'static str);
+
+impl ApiError {
+    /// An error with an explicit status and code.
+    pub fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> Self {
+        ApiError {
+            status,
+            code,
+            message: message.into(),
+        }
+    }
+
+    /// 404 for a missing episode.
+    pub fn not_found(id: &str) -> Self {
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            "not_found",
+            format!("no episode {id:?} is stored"),
+        )
+    }
+
+    /// 400 for a bad query parameter.
+    pub fn bad_query(message: impl Into<String>) -> Self {
+        ApiError::new(StatusCode::BAD_REQUEST, "bad_query", message)
+    }
+}
+
+impl From<InputError> for ApiError {
+    fn from(e: InputError) -> Self {
+        // Malformed JSON is a bad request; well-formed JSON that breaks a rule is 422.
+        let status = match e.kind {
+            InputErrorKind::BadJson => StatusCode::BAD_REQUEST,
+            _ => StatusCode::UNPROCESSABLE_ENTITY,
+        };
+        ApiError::new(status, e.kind.as_str(), e.to_string())
+    }
+}
+
+impl From<CorpusError> for ApiError {
+    fn from(e: CorpusError) -> Self {
+        match e {
+            CorpusError::Input(i) => i.into(),
+            CorpusError::Conflict { .. } => {
+                ApiError::new(StatusCode::CONFLICT, "conflict", e.to_string())
+            }
+            CorpusError::NotFound(id) => ApiError::not_found(&id),
+            CorpusError::ShuttingDown => ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "shutting_down",
+                "the service is shutting down; retry against the restarted service",
+            ),
+            CorpusError::Store(s) => {
+                tracing::error!("storage failure: {s}");
+                ApiError::new(
+                    StatusCode::INTERNAL_SERVER_ERROR,
+                    "storage_failed",
+                    format!("{s}; nothing of this request was acknowledged"),
+                )
+            }
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let body = serde_json::json!({"error": {"code": self.code, "message": self.message}});
+        let mut r = (self.status, Json(body)).into_response();
+        r.extensions_mut().insert(ErrorCode(self.code));
+        r
+    }
+}

@@ -1,0 +1,225 @@
+//! The HTTP service of SPEC §5: thin axum handlers over [`crate::corpus`].
+//!
+//! - [`error`]: the JSON error body every refusal uses.
+//! - [`routes`]: the handlers, auth and ETags.
+//! - [`metrics`]: the Prometheus text of `/metrics`.
+//! - [`client`]: a small HTTP client for the demo and the load generator.
+//!
+//! [`serve`] wires it together: open the store, rebuild the derived state, listen, and on
+//! SIGINT/SIGTERM stop accepting, let in-flight requests finish, drain the writer, exit.
+
+pub mod client;
+pub mod error;
+pub mod metrics;
+pub mod routes;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use crate::config::Config;
+use crate::corpus::{self, CorpusError, CorpusHandle, CorpusOptions};
+use crate::store::{HistoryReader, Store, StoreError};
+
+/// Why the service could not start or stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("opening the store: {0}")]
+    Store(#[from] StoreError),
+    #[error("starting the corpus: {0}")]
+    Corpus(#[from] CorpusError),
+    #[error("cannot listen on {addr}: {source} (is another process using it? pick another with --listen)")]
+    Bind {
+        addr: String,
+        source: std::io::Error,
+    },
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+    #[error("demo: {0}")]
+    Demo(String),
+}
+
+/// What every handler shares.
+pub struct AppState {
+    pub corpus: CorpusHandle,
+    pub token: Option<String>,
+    pub history: Mutex<HistoryReader>,
+    pub started: Instant,
+}
+
+/// Runs the service until SIGINT or SIGTERM, on a runtime of its own (the binary's entry).
+pub fn run(config: Config, demo: bool) -> Result<(), ServeError> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("urvc-http")
+        .build()?;
+    rt.block_on(serve(config, demo, shutdown_signal(), None))
+}
+
+/// Resolves on SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        if tokio::signal::ctrl_c().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {},
+        () = term => {},
+    }
+    tracing::info!("shutdown requested: finishing in-flight requests and writes");
+}
+
+/// Serves until `shutdown` resolves. `ready` receives the bound address once listening.
+pub async fn serve(
+    config: Config,
+    demo: bool,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+    ready: Option<tokio::sync::oneshot::Sender<SocketAddr>>,
+) -> Result<(), ServeError> {
+    tracing::info!("effective configuration:\n{}", config.masked());
+    let data_dir = config.server.data_dir.clone();
+    let opts = CorpusOptions {
+        params: config.engine.params(),
+        threads: config.engine.threads(),
+        keep_versions: config.server.keep_versions,
+    };
+    let (corpus, writer, startup) = tokio::task::spawn_blocking(move || {
+        let opened = Store::open(&data_dir)?;
+        if opened.orphan_bytes > 0 {
+            tracing::warn!(
+                bytes = opened.orphan_bytes,
+                "dropped orphan vectors left by an interrupted ingest (never acknowledged)"
+            );
+        }
+        corpus::start(opened, opts).map_err(ServeError::from)
+    })
+    .await
+    .map_err(|e| ServeError::Io(std::io::Error::other(e)))??;
+    tracing::info!(
+        episodes = startup.episodes,
+        frames = startup.frames,
+        corpus_version = startup.version,
+        secs = format!("{:.3}", startup.rebuild_secs),
+        "derived state rebuilt from the store"
+    );
+    let history = HistoryReader::open(&config.server.data_dir)?;
+    if config.server.token.is_none() {
+        tracing::warn!(
+            "NO WRITE TOKEN IS CONFIGURED: anyone who can reach {} can POST and DELETE episodes. Set URVC_TOKEN (or server.token) to require `Authorization: Bearer <token>`.",
+            config.server.listen
+        );
+    }
+    let state = Arc::new(AppState {
+        corpus: corpus.clone(),
+        token: config.server.token.clone(),
+        history: Mutex::new(history),
+        started: Instant::now(),
+    });
+    let app = routes::router(Arc::clone(&state), config.server.max_body_bytes);
+    let listener = tokio::net::TcpListener::bind(&config.server.listen)
+        .await
+        .map_err(|source| ServeError::Bind {
+            addr: config.server.listen.clone(),
+            source,
+        })?;
+    let addr = listener.local_addr()?;
+    tracing::info!(
+        "listening on http://{addr} (data in {})",
+        config.server.data_dir.display()
+    );
+    if let Some(tx) = ready {
+        let _ = tx.send(addr);
+    }
+    if demo {
+        let token = config.server.token.clone();
+        tokio::spawn(async move {
+            if let Err(e) = seed_demo(addr, token).await {
+                tracing::error!("demo seeding failed: {e}");
+            }
+        });
+    }
+    axum::serve(listener, app)
+        .with_graceful_shutdown(shutdown)
+        .await?;
+    // Every connection is closed; dropping the last handles ends the writer after it has
+    // finished the writes it holds.
+    drop(state);
+    drop(corpus);
+    tokio::task::spawn_blocking(move || writer.join())
+        .await
+        .map_err(|e| ServeError::Io(std::io::Error::other(e)))?
+        .map_err(|_| ServeError::Io(std::io::Error::other("the writer thread panicked")))?;
+    tracing::info!("stopped cleanly");
+    Ok(())
+}
+
+/// Seeds a small synthetic corpus through the HTTP ingest path, as a rig would, and prints
+/// where to look. Idempotent: on a data directory that already holds it, every POST is a
+/// no-op.
+async fn seed_demo(addr: SocketAddr, token: Option<String>) -> Result<(), ServeError> {
+    use crate::synth::{generate, SynthConfig};
+    let cfg = SynthConfig {
+        episodes: 24,
+        frames: 80,
+        dim: 64,
+        seed: 7,
+        task: "demo_fold".into(),
+        ..SynthConfig::default()
+    };
+    let records = generate(&cfg);
+    let mut client = client::Client::connect(addr, token)
+        .await
+        .map_err(|e| ServeError::Demo(e.to_string()))?;
+    let mut version = 0;
+    for chunk in records.chunks(8) {
+        let mut body = Vec::new();
+        for r in chunk {
+            serde_json::to_writer(&mut body, r).map_err(|e| ServeError::Demo(e.to_string()))?;
+            body.push(b'\n');
+        }
+        let (status, answer) = client
+            .send(
+                "POST",
+                "/v1/episodes",
+                Some("application/x-ndjson"),
+                body.into(),
+            )
+            .await
+            .map_err(|e| ServeError::Demo(e.to_string()))?;
+        if status >= 300 {
+            return Err(ServeError::Demo(format!(
+                "POST answered {status}: {}",
+                String::from_utf8_lossy(&answer)
+            )));
+        }
+        if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&answer) {
+            version = v["corpus_version"].as_u64().unwrap_or(version);
+        }
+    }
+    let first = records.first().map_or("", |r| r.episode_id.as_str());
+    println!(
+        "\nurvc demo: {} synthetic episodes of task {:?} ingested through POST /v1/episodes (corpus version {version}).\n\
+         Look at them:\n  \
+         curl http://{addr}/v1/stats?task={}\n  \
+         curl http://{addr}/v1/episodes\n  \
+         curl http://{addr}/v1/episodes/{first}/labels\n  \
+         open http://{addr}/ for the dashboard\n",
+        records.len(),
+        cfg.task,
+        cfg.task
+    );
+    Ok(())
+}

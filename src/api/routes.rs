@@ -1,0 +1,462 @@
+//! Handlers: each parses its request, calls the corpus, and renders. Reads use the latest
+//! published snapshot and never wait on the writer; writes go through the writer's queue.
+
+use std::sync::Arc;
+
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::extract::{DefaultBodyLimit, Path, Query, Request, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{Html, IntoResponse, Response};
+use axum::routing::get;
+use axum::{Json, Router};
+use serde::Deserialize;
+
+use super::error::{ApiError, ErrorCode};
+use super::AppState;
+use crate::corpus::{PastVersion, Snapshot};
+use crate::model::{parse_episode, InputError, InputErrorKind};
+
+type Shared = State<Arc<AppState>>;
+
+/// The service's routes, with the body limit, write auth and error counting.
+pub fn router(state: Arc<AppState>, max_body_bytes: usize) -> Router {
+    let writes = Router::new()
+        .route("/v1/episodes", axum::routing::post(post_episodes))
+        .route("/v1/episodes/{id}", axum::routing::delete(delete_episode))
+        .route_layer(middleware::from_fn_with_state(
+            Arc::clone(&state),
+            require_token,
+        ));
+    let reads = Router::new()
+        .route("/", get(dashboard))
+        .route("/healthz", get(healthz))
+        .route("/metrics", get(super::metrics::render))
+        .route("/v1/episodes", get(list_episodes))
+        .route("/v1/episodes/{id}", get(get_episode))
+        .route("/v1/episodes/{id}/labels", get(get_labels))
+        .route("/v1/stats", get(get_stats))
+        .route("/v1/stats/history", get(get_stats_history));
+    writes
+        .merge(reads)
+        .fallback(|| async {
+            ApiError::new(
+                StatusCode::NOT_FOUND,
+                "no_route",
+                "no such route; see SPEC §5 for the API",
+            )
+        })
+        .layer(middleware::from_fn_with_state(
+            Arc::clone(&state),
+            count_errors,
+        ))
+        .layer(DefaultBodyLimit::max(max_body_bytes))
+        .with_state(state)
+}
+
+/// Counts every error response by its code, for `/metrics`.
+async fn count_errors(State(s): Shared, req: Request, next: Next) -> Response {
+    let r = next.run(req).await;
+    if let Some(ErrorCode(code)) = r.extensions().get::<ErrorCode>() {
+        s.corpus.telemetry().error(code);
+    }
+    r
+}
+
+/// Compares in time independent of where the inputs differ (their lengths may show).
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    let diff = a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y));
+    std::hint::black_box(diff) == 0
+}
+
+/// Writes need `Authorization: Bearer <token>` when a token is configured. Runs before the
+/// body is read, so an unauthenticated upload is refused without being buffered.
+async fn require_token(State(s): Shared, req: Request, next: Next) -> Response {
+    if let Some(token) = &s.token {
+        let given = req
+            .headers()
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "));
+        let err = match given {
+            None => Some("this write needs `Authorization: Bearer <token>` (the token the service was started with, e.g. URVC_TOKEN)"),
+            Some(g) if !constant_time_eq(g.trim().as_bytes(), token.as_bytes()) => {
+                Some("the bearer token is wrong")
+            }
+            Some(_) => None,
+        };
+        if let Some(m) = err {
+            let mut r = ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", m).into_response();
+            r.headers_mut()
+                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            return r;
+        }
+    }
+    next.run(req).await
+}
+
+fn body_error(r: &BytesRejection) -> ApiError {
+    if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "payload_too_large",
+            "the request body exceeds server.max_body_bytes; split an NDJSON batch, send embeddings as `embeddings_b64` (f16 halves the size), or raise URVC_MAX_BODY_BYTES",
+        )
+    } else {
+        ApiError::new(r.status(), "bad_body", r.body_text())
+    }
+}
+
+/// Parses a body: NDJSON (one episode per line) when the content type says so, else one
+/// JSON episode. Every line is validated before anything is sent to the writer.
+fn parse_body(
+    body: &[u8],
+    ndjson: bool,
+) -> Result<Vec<(crate::model::Episode, Option<usize>)>, ApiError> {
+    let text = std::str::from_utf8(body).map_err(|e| {
+        ApiError::from(InputError {
+            kind: InputErrorKind::BadJson,
+            line: None,
+            episode: None,
+            field: None,
+            frame: None,
+            message: format!("the body is not UTF-8: {e}"),
+        })
+    })?;
+    if !ndjson {
+        return Ok(vec![(parse_episode(text)?, None)]);
+    }
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        out.push((
+            parse_episode(line).map_err(|e| e.at_line(i + 1))?,
+            Some(i + 1),
+        ));
+    }
+    if out.is_empty() {
+        return Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "empty_body",
+            "the NDJSON body holds no episode",
+        ));
+    }
+    Ok(out)
+}
+
+async fn post_episodes(
+    State(s): Shared,
+    headers: HeaderMap,
+    body: Result<Bytes, BytesRejection>,
+) -> Result<Response, ApiError> {
+    s.corpus
+        .telemetry()
+        .ingest_requests
+        .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let body = body.map_err(|r| body_error(&r))?;
+    let ndjson = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|ct| ct.contains("ndjson") || ct.contains("jsonl"));
+    // Decoding and validating a large body is CPU work: keep it off the async workers.
+    let episodes = tokio::task::spawn_blocking(move || parse_body(&body, ndjson))
+        .await
+        .map_err(|e| {
+            ApiError::new(
+                StatusCode::INTERNAL_SERVER_ERROR,
+                "internal",
+                format!("parsing failed: {e}"),
+            )
+        })??;
+    let outcome = s.corpus.ingest(episodes).await?;
+    let created = outcome.episodes.iter().any(|e| e.status == "created");
+    let status = if created {
+        StatusCode::CREATED
+    } else {
+        StatusCode::OK
+    };
+    Ok((status, Json(outcome)).into_response())
+}
+
+async fn delete_episode(State(s): Shared, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let outcome = s.corpus.delete(id).await?;
+    Ok(Json(outcome).into_response())
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ListQuery {
+    offset: Option<usize>,
+    limit: Option<usize>,
+    task: Option<String>,
+}
+
+/// Largest page of `GET /v1/episodes`.
+const MAX_PAGE: usize = 1000;
+
+async fn list_episodes(
+    State(s): Shared,
+    q: Result<Query<ListQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Response, ApiError> {
+    let Query(q) = q.map_err(|e| ApiError::bad_query(e.body_text()))?;
+    let snap = s.corpus.latest();
+    let offset = q.offset.unwrap_or(0);
+    let limit = q.limit.unwrap_or(100).clamp(1, MAX_PAGE);
+    let all: Vec<_> = snap
+        .order
+        .iter()
+        .filter(|e| q.task.as_deref().is_none_or(|t| e.task == t))
+        .collect();
+    let page: Vec<serde_json::Value> = all
+        .iter()
+        .skip(offset)
+        .take(limit)
+        .map(|e| {
+            serde_json::json!({
+                "episode_id": e.episode_id, "task": e.task, "seq": e.seq,
+                "version_added": e.version_added, "frames": e.frames,
+            })
+        })
+        .collect();
+    let next = (offset + page.len() < all.len()).then_some(offset + page.len());
+    Ok(Json(serde_json::json!({
+        "corpus_version": snap.version,
+        "total": all.len(),
+        "offset": offset,
+        "next_offset": next,
+        "episodes": page,
+    }))
+    .into_response())
+}
+
+async fn get_episode(State(s): Shared, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let snap = s.corpus.latest();
+    let info = snap
+        .episodes
+        .get(&id)
+        .ok_or_else(|| ApiError::not_found(&id))?;
+    let mut v = serde_json::to_value(&**info).unwrap_or_default();
+    v["corpus_version"] = snap.version.into();
+    Ok(Json(v).into_response())
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LabelsQuery {
+    version: Option<u64>,
+}
+
+/// Whether `If-None-Match` already names `etag`.
+fn not_modified(headers: &HeaderMap, etag: &str) -> bool {
+    headers
+        .get(header::IF_NONE_MATCH)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.split(',').any(|t| t.trim() == etag || t.trim() == "*"))
+}
+
+fn with_etag(etag: &str, headers: &HeaderMap, body: impl FnOnce() -> Vec<u8>) -> Response {
+    let tag = HeaderValue::from_str(etag).unwrap_or(HeaderValue::from_static("\"0\""));
+    if not_modified(headers, etag) {
+        return (StatusCode::NOT_MODIFIED, [(header::ETAG, tag)]).into_response();
+    }
+    (
+        [
+            (
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/json"),
+            ),
+            (header::ETAG, tag),
+            (header::CACHE_CONTROL, HeaderValue::from_static("no-cache")),
+        ],
+        body(),
+    )
+        .into_response()
+}
+
+fn pinned(s: &AppState, version: Option<u64>) -> Result<(Arc<Snapshot>, bool), ApiError> {
+    let latest = s.corpus.latest();
+    match version {
+        None => Ok((latest, true)),
+        Some(v) if v == latest.version => Ok((latest, true)),
+        Some(v) => match s.corpus.version(v) {
+            PastVersion::Found(snap) => {
+                let is_latest = snap.version == latest.version;
+                Ok((snap, is_latest))
+            }
+            PastVersion::Gone { oldest_kept } => Err(ApiError::new(
+                StatusCode::GONE,
+                "version_gone",
+                format!("corpus version {v} is no longer kept (the oldest kept is {oldest_kept}, the latest {}); read the latest, or raise server.keep_versions", latest.version),
+            )),
+            PastVersion::Future => Err(ApiError::new(
+                StatusCode::NOT_FOUND,
+                "unknown_version",
+                format!("corpus version {v} does not exist yet (the latest is {})", latest.version),
+            )),
+        },
+    }
+}
+
+async fn get_labels(
+    State(s): Shared,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    q: Result<Query<LabelsQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Response, ApiError> {
+    let Query(q) = q.map_err(|e| ApiError::bad_query(e.body_text()))?;
+    let (snap, is_latest) = pinned(&s, q.version)?;
+    let info = snap.episodes.get(&id).ok_or_else(|| {
+        if q.version.is_some() {
+            ApiError::new(
+                StatusCode::NOT_FOUND,
+                "not_found",
+                format!("no episode {id:?} in corpus version {}", snap.version),
+            )
+        } else {
+            ApiError::not_found(&id)
+        }
+    })?;
+    let task = snap
+        .tasks
+        .get(&info.task)
+        .ok_or_else(|| ApiError::not_found(&id))?;
+    let entry = task
+        .labels
+        .get(&id)
+        .ok_or_else(|| ApiError::not_found(&id))?;
+    let up_to_date = is_latest && s.corpus.task_settled(&info.task);
+    let etag = format!(
+        "\"l{}-{}-{}\"",
+        entry.seq,
+        task.version,
+        u8::from(up_to_date)
+    );
+    Ok(with_etag(&etag, &headers, || {
+        // `{"up_to_date":…,` + the cached labels object without its opening brace.
+        let json = entry.json();
+        let mut out = Vec::with_capacity(json.len() + 24);
+        out.extend_from_slice(if up_to_date {
+            b"{\"up_to_date\":true,"
+        } else {
+            b"{\"up_to_date\":false,"
+        });
+        out.extend_from_slice(json.get(1..).unwrap_or(b"}"));
+        out
+    }))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StatsQuery {
+    task: Option<String>,
+    limit: Option<usize>,
+}
+
+async fn get_stats(
+    State(s): Shared,
+    headers: HeaderMap,
+    q: Result<Query<StatsQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Response, ApiError> {
+    let Query(q) = q.map_err(|e| ApiError::bad_query(e.body_text()))?;
+    let snap = s.corpus.latest();
+    match q.task {
+        Some(t) => {
+            let task = snap.tasks.get(&t).ok_or_else(|| {
+                ApiError::new(
+                    StatusCode::NOT_FOUND,
+                    "unknown_task",
+                    format!("no episode of task {t:?} is stored"),
+                )
+            })?;
+            let up = s.corpus.task_settled(&t);
+            let etag = format!("\"s{}-{}\"", task.version, u8::from(up));
+            Ok(with_etag(&etag, &headers, || {
+                let mut v = serde_json::to_value(&task.stats).unwrap_or_default();
+                v["up_to_date"] = up.into();
+                serde_json::to_vec(&v).unwrap_or_default()
+            }))
+        }
+        None => {
+            let etag = format!("\"a{}\"", snap.version);
+            Ok(with_etag(&etag, &headers, || {
+                let tasks: Vec<_> = snap.tasks.values().map(|t| &t.stats).collect();
+                serde_json::to_vec(&serde_json::json!({
+                    "corpus_version": snap.version,
+                    "tasks": tasks,
+                }))
+                .unwrap_or_default()
+            }))
+        }
+    }
+}
+
+async fn get_stats_history(
+    State(s): Shared,
+    q: Result<Query<StatsQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Response, ApiError> {
+    let Query(q) = q.map_err(|e| ApiError::bad_query(e.body_text()))?;
+    let task = q
+        .task
+        .ok_or_else(|| ApiError::bad_query("`task` is required: /v1/stats/history?task=NAME"))?;
+    let limit = q.limit.unwrap_or(1000).clamp(1, 100_000);
+    let s2 = Arc::clone(&s);
+    let t2 = task.clone();
+    let rows = tokio::task::spawn_blocking(move || {
+        let h = s2
+            .history
+            .lock()
+            .map_err(|_| "history reader poisoned".to_string())?;
+        if !h.has_task(&t2).map_err(|e| e.to_string())? {
+            return Ok(None);
+        }
+        h.stats_history(&t2, limit)
+            .map(Some)
+            .map_err(|e| e.to_string())
+    })
+    .await
+    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))?
+    .map_err(|e: String| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "storage_failed", e))?
+    .ok_or_else(|| {
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            "unknown_task",
+            format!("task {task:?} has no history"),
+        )
+    })?;
+    let mut body = format!(
+        "{{\"task\":{},\"history\":[",
+        serde_json::Value::String(task)
+    );
+    body.push_str(&rows.join(","));
+    body.push_str("]}");
+    Ok((
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/json"),
+        )],
+        body,
+    )
+        .into_response())
+}
+
+async fn healthz(State(s): Shared) -> Response {
+    let snap = s.corpus.latest();
+    Json(serde_json::json!({
+        "status": "ok",
+        "corpus_version": snap.version,
+        "episodes": snap.order.len(),
+        "frames": snap.frames,
+        "uptime_secs": s.started.elapsed().as_secs(),
+    }))
+    .into_response()
+}
+
+async fn dashboard() -> Html<&'static str> {
+    Html(include_str!("dashboard.html"))
+}

@@ -1,0 +1,340 @@
+//! The service's configuration: compiled-in defaults, then `config/urvc.toml` (or `--config`),
+//! then `URVC_…` environment variables, then command-line flags — each layer overriding the
+//! one before, so a deployment can keep one file and vary a key per machine.
+//!
+//! Every key has one environment variable, `URVC_` + the key in upper case (keys are unique
+//! across sections): `URVC_LISTEN`, `URVC_DATA_DIR`, `URVC_MAX_BODY_BYTES`, `URVC_TOKEN`,
+//! `URVC_KEEP_VERSIONS`, `URVC_ENGINE`, `URVC_TAU`, `URVC_RHO`, `URVC_TOP_M` (`none` for
+//! uncapped), `URVC_HORIZON`, `URVC_POSITIVE_FRAC`, `URVC_THREADS`.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::model::Params;
+
+/// Why the configuration cannot be used; each names the key or file at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("config file {path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("environment variable {var}={value:?}: {message}")]
+    Env {
+        var: String,
+        value: String,
+        message: String,
+    },
+    #[error("invalid configuration: {0}")]
+    Invalid(String),
+}
+
+/// The whole configuration, as `config/urvc.toml` lays it out.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub server: ServerConfig,
+    pub engine: EngineConfig,
+}
+
+/// Where the service listens and keeps its data, and what it accepts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    /// Socket address to listen on.
+    pub listen: String,
+    /// Directory of the SQLite database and the vector segments (created if missing).
+    pub data_dir: PathBuf,
+    /// Largest accepted request body; past it the answer is 413.
+    pub max_body_bytes: usize,
+    /// Bearer token that writes (POST, DELETE) must present; none leaves writes open.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub token: Option<String>,
+    /// Past corpus versions kept in memory for `GET …/labels?version=`.
+    pub keep_versions: usize,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        ServerConfig {
+            listen: "127.0.0.1:7878".into(),
+            data_dir: PathBuf::from("urvc-data"),
+            // A 2,000-frame 1152-d episode is ~6 MB as b64 f16 and ~25 MB as nested JSON
+            // arrays; 64 MiB takes either with room to spare.
+            max_body_bytes: 64 << 20,
+            token: None,
+            keep_versions: 16,
+        }
+    }
+}
+
+/// The matching engine and the correction's parameters (SPEC §2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EngineConfig {
+    /// `exact` (the only engine so far).
+    pub kind: String,
+    pub tau: f64,
+    pub rho: f64,
+    /// Cap m; absent means uncapped.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub top_m: Option<usize>,
+    pub horizon: f64,
+    pub positive_frac: f64,
+    /// Worker threads of the similarity products (0: the machine's cores).
+    pub threads: usize,
+}
+
+impl Default for EngineConfig {
+    fn default() -> Self {
+        let p = Params::default();
+        EngineConfig {
+            kind: "exact".into(),
+            tau: p.tau,
+            rho: p.rho,
+            top_m: p.top_m,
+            horizon: p.horizon,
+            positive_frac: p.positive_frac,
+            threads: 0,
+        }
+    }
+}
+
+impl EngineConfig {
+    /// The correction parameters these keys give.
+    pub fn params(&self) -> Params {
+        Params {
+            tau: self.tau,
+            rho: self.rho,
+            top_m: self.top_m,
+            horizon: self.horizon,
+            positive_frac: self.positive_frac,
+        }
+    }
+
+    /// Worker threads, with 0 resolved to the machine's cores.
+    pub fn threads(&self) -> usize {
+        if self.threads > 0 {
+            self.threads
+        } else {
+            std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+        }
+    }
+}
+
+/// Values given on the command line; `None` leaves the layer below in force.
+#[derive(Debug, Clone, Default)]
+pub struct Overrides {
+    pub listen: Option<String>,
+    pub data_dir: Option<PathBuf>,
+    pub engine: Option<String>,
+    pub tau: Option<f64>,
+    pub rho: Option<f64>,
+    pub top_m: Option<usize>,
+    pub horizon: Option<f64>,
+    pub positive_frac: Option<f64>,
+    pub threads: Option<usize>,
+}
+
+impl Config {
+    /// Builds the effective configuration: defaults, then `file` (when given), then the
+    /// environment as read by `env`, then `flags`; and checks it.
+    pub fn load(
+        file: Option<&Path>,
+        env: impl Fn(&str) -> Option<String>,
+        flags: &Overrides,
+    ) -> Result<Config, ConfigError> {
+        let mut cfg = match file {
+            None => Config::default(),
+            Some(path) => {
+                let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+                    path: path.to_path_buf(),
+                    source,
+                })?;
+                toml::from_str(&text).map_err(|e| ConfigError::Parse {
+                    path: path.to_path_buf(),
+                    message: e.to_string(),
+                })?
+            }
+        };
+        cfg.apply_env(env)?;
+        cfg.apply_flags(flags);
+        cfg.check()?;
+        Ok(cfg)
+    }
+
+    fn apply_env(&mut self, env: impl Fn(&str) -> Option<String>) -> Result<(), ConfigError> {
+        fn parse<T: std::str::FromStr>(var: &str, value: &str) -> Result<T, ConfigError>
+        where
+            T::Err: std::fmt::Display,
+        {
+            value.trim().parse().map_err(|e: T::Err| ConfigError::Env {
+                var: var.into(),
+                value: value.into(),
+                message: e.to_string(),
+            })
+        }
+        let s = &mut self.server;
+        let e = &mut self.engine;
+        if let Some(v) = env("URVC_LISTEN") {
+            s.listen = v;
+        }
+        if let Some(v) = env("URVC_DATA_DIR") {
+            s.data_dir = PathBuf::from(v);
+        }
+        if let Some(v) = env("URVC_MAX_BODY_BYTES") {
+            s.max_body_bytes = parse("URVC_MAX_BODY_BYTES", &v)?;
+        }
+        if let Some(v) = env("URVC_TOKEN") {
+            s.token = (!v.is_empty()).then_some(v);
+        }
+        if let Some(v) = env("URVC_KEEP_VERSIONS") {
+            s.keep_versions = parse("URVC_KEEP_VERSIONS", &v)?;
+        }
+        if let Some(v) = env("URVC_ENGINE") {
+            e.kind = v;
+        }
+        if let Some(v) = env("URVC_TAU") {
+            e.tau = parse("URVC_TAU", &v)?;
+        }
+        if let Some(v) = env("URVC_RHO") {
+            e.rho = parse("URVC_RHO", &v)?;
+        }
+        if let Some(v) = env("URVC_TOP_M") {
+            let t = v.trim();
+            e.top_m = if t.is_empty() || t.eq_ignore_ascii_case("none") {
+                None
+            } else {
+                Some(parse("URVC_TOP_M", t)?)
+            };
+        }
+        if let Some(v) = env("URVC_HORIZON") {
+            e.horizon = parse("URVC_HORIZON", &v)?;
+        }
+        if let Some(v) = env("URVC_POSITIVE_FRAC") {
+            e.positive_frac = parse("URVC_POSITIVE_FRAC", &v)?;
+        }
+        if let Some(v) = env("URVC_THREADS") {
+            e.threads = parse("URVC_THREADS", &v)?;
+        }
+        Ok(())
+    }
+
+    fn apply_flags(&mut self, f: &Overrides) {
+        let s = &mut self.server;
+        let e = &mut self.engine;
+        if let Some(v) = &f.listen {
+            s.listen = v.clone();
+        }
+        if let Some(v) = &f.data_dir {
+            s.data_dir = v.clone();
+        }
+        if let Some(v) = &f.engine {
+            e.kind = v.clone();
+        }
+        if let Some(v) = f.tau {
+            e.tau = v;
+        }
+        if let Some(v) = f.rho {
+            e.rho = v;
+        }
+        if let Some(v) = f.top_m {
+            e.top_m = Some(v);
+        }
+        if let Some(v) = f.horizon {
+            e.horizon = v;
+        }
+        if let Some(v) = f.positive_frac {
+            e.positive_frac = v;
+        }
+        if let Some(v) = f.threads {
+            e.threads = v;
+        }
+    }
+
+    fn check(&self) -> Result<(), ConfigError> {
+        self.engine
+            .params()
+            .validate()
+            .map_err(ConfigError::Invalid)?;
+        if self.engine.kind != "exact" {
+            return Err(ConfigError::Invalid(format!(
+                "engine.kind is {:?}; this build has only \"exact\"",
+                self.engine.kind
+            )));
+        }
+        if self.server.max_body_bytes < 1024 {
+            return Err(ConfigError::Invalid(format!(
+                "server.max_body_bytes is {}; at least 1024 is needed for any episode",
+                self.server.max_body_bytes
+            )));
+        }
+        Ok(())
+    }
+
+    /// The configuration as TOML with the token masked, for the start-up log.
+    pub fn masked(&self) -> String {
+        let mut c = self.clone();
+        if c.server.token.is_some() {
+            c.server.token = Some("********".into());
+        }
+        toml::to_string(&c).unwrap_or_else(|e| format!("(cannot render config: {e})"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn env_overrides_file_and_flags_override_env() {
+        let dir = std::env::temp_dir().join(format!("urvc-config-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("c.toml");
+        std::fs::write(
+            &path,
+            "[server]\nlisten = \"127.0.0.1:1\"\n[engine]\ntau = 0.2\nrho = 0.8\n",
+        )
+        .unwrap();
+        let env = |k: &str| match k {
+            "URVC_RHO" => Some("0.85".to_string()),
+            "URVC_TOKEN" => Some("s3cret".to_string()),
+            "URVC_TOP_M" => Some("4".to_string()),
+            _ => None,
+        };
+        let flags = Overrides {
+            listen: Some("127.0.0.1:2".into()),
+            ..Overrides::default()
+        };
+        let c = Config::load(Some(&path), env, &flags).unwrap();
+        assert_eq!(c.server.listen, "127.0.0.1:2");
+        assert_eq!(c.engine.tau, 0.2);
+        assert_eq!(c.engine.rho, 0.85);
+        assert_eq!(c.engine.top_m, Some(4));
+        assert_eq!(c.server.token.as_deref(), Some("s3cret"));
+        assert!(!c.masked().contains("s3cret"));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn shipped_config_file_equals_the_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/urvc.toml");
+        let c = Config::load(Some(&path), |_| None, &Overrides::default()).unwrap();
+        assert_eq!(c, Config::default());
+    }
+
+    #[test]
+    fn bad_env_value_names_the_variable() {
+        let err = Config::load(
+            None,
+            |k| (k == "URVC_TAU").then(|| "wide".to_string()),
+            &Overrides::default(),
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("URVC_TAU"), "{err}");
+    }
+}

@@ -1,0 +1,995 @@
+//! The single writer: applies ingests and deletions in order, keeps each task's match state
+//! up to date one episode at a time, and publishes immutable corpus versions to readers.
+//!
+//! Why one writer on its own OS thread: every write is fsync + matrix products, CPU-bound
+//! and blocking, so it must not run on the async runtime; one writer makes ingest order
+//! total (it is part of the math: it breaks ties and orients every pair product) and needs
+//! no locking of the match state. Readers never touch that state: they clone an
+//! `Arc<Snapshot>` out of a `RwLock` held only for the pointer swap, so a GET never waits on
+//! a recomputation and always sees one whole version.
+//!
+//! Incremental = batch, exactly: a new episode `b` is matched against every stored episode
+//! `a` of its task with `match_pair(a, b)` — `a` the earlier-ingested, the same orientation
+//! the batch engine uses, so the f32 products are bit-identical. Only frames whose match
+//! lists changed (every frame of `b`, and each old frame that gained a representative in
+//! `b`; on deletion, each frame that had one in the deleted episode) get their corrected
+//! label recomputed; advantages are recomputed for the episodes holding those frames, then
+//! the task-wide positive ranking and the stats.
+
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
+use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
+use std::sync::{mpsc, Arc, Mutex, OnceLock, RwLock};
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::correct::advantage::{advantage, positive_labels};
+use crate::correct::exact::{match_pair, EpisodeView, MatchParams, PairMatches, PairScratch};
+use crate::correct::matches::{corrected, used_matches, MatchState, Slot};
+use crate::correct::metrics::{self, TaskStats};
+use crate::model::{check_task_dim, Episode, InputError, InputErrorKind, Labels, Params};
+use crate::store::{content_hash, Opened, Store, StoreError, StoredEpisode};
+
+/// Why a write was refused or failed. Refusals leave the corpus unchanged.
+#[derive(Debug, thiserror::Error)]
+pub enum CorpusError {
+    #[error("{0}")]
+    Input(InputError),
+    #[error("episode {id:?} is already stored with different content (since corpus version {version}); delete it first or use a new episode_id")]
+    Conflict { id: String, version: u64 },
+    #[error("no episode {0:?}")]
+    NotFound(String),
+    #[error("storage failed: {0}")]
+    Store(#[from] StoreError),
+    #[error("the service is shutting down")]
+    ShuttingDown,
+}
+
+/// The published view of one stored episode: what `GET /v1/episodes` lists.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeInfo {
+    pub episode_id: String,
+    pub task: String,
+    /// Ingest order.
+    pub seq: u64,
+    pub version_added: u64,
+    pub frames: usize,
+    pub num_frames: u64,
+    pub dim: usize,
+    pub content_hash: String,
+    pub has_progress_true: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub meta: Option<serde_json::Value>,
+}
+
+/// One episode's labels in a published version, with its JSON rendered once on first read.
+#[derive(Debug)]
+pub struct LabelsEntry {
+    pub labels: Labels,
+    /// Ingest order of the episode (part of the ETag).
+    pub seq: u64,
+    json: OnceLock<Vec<u8>>,
+}
+
+impl LabelsEntry {
+    /// The labels as JSON (rendered once; a busy GET path then only copies bytes).
+    pub fn json(&self) -> &[u8] {
+        self.json
+            .get_or_init(|| serde_json::to_vec(&self.labels).unwrap_or_default())
+    }
+}
+
+/// One task as of a version.
+#[derive(Debug)]
+pub struct TaskSnapshot {
+    pub task: String,
+    /// The corpus version in which this task last changed; its labels and stats carry it.
+    pub version: u64,
+    pub labels: HashMap<String, Arc<LabelsEntry>>,
+    pub stats: TaskStats,
+}
+
+/// An immutable corpus version: everything a reader needs, consistent by construction.
+#[derive(Debug, Default)]
+pub struct Snapshot {
+    pub version: u64,
+    pub tasks: BTreeMap<String, Arc<TaskSnapshot>>,
+    pub episodes: Arc<HashMap<String, Arc<EpisodeInfo>>>,
+    /// Episodes in ingest order.
+    pub order: Arc<Vec<Arc<EpisodeInfo>>>,
+    pub frames: usize,
+}
+
+/// A fixed-bucket latency histogram (Prometheus-style cumulative buckets at render time).
+#[derive(Debug)]
+pub struct Histogram {
+    pub bounds: &'static [f64],
+    counts: Vec<AtomicU64>,
+    sum_micros: AtomicU64,
+    count: AtomicU64,
+}
+
+impl Histogram {
+    fn new(bounds: &'static [f64]) -> Self {
+        Histogram {
+            bounds,
+            counts: bounds.iter().map(|_| AtomicU64::new(0)).collect(),
+            sum_micros: AtomicU64::new(0),
+            count: AtomicU64::new(0),
+        }
+    }
+
+    /// Records one observation in seconds.
+    pub fn observe(&self, secs: f64) {
+        if let Some(i) = self.bounds.iter().position(|&b| secs <= b) {
+            self.counts[i].fetch_add(1, Ordering::Relaxed);
+        }
+        self.sum_micros
+            .fetch_add((secs * 1e6) as u64, Ordering::Relaxed);
+        self.count.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Cumulative counts per bound, the sum in seconds, and the total count.
+    pub fn read(&self) -> (Vec<u64>, f64, u64) {
+        let mut acc = 0;
+        let cum = self
+            .counts
+            .iter()
+            .map(|c| {
+                acc += c.load(Ordering::Relaxed);
+                acc
+            })
+            .collect();
+        (
+            cum,
+            self.sum_micros.load(Ordering::Relaxed) as f64 / 1e6,
+            self.count.load(Ordering::Relaxed),
+        )
+    }
+}
+
+/// Counters the writer and the HTTP layer update and `/metrics` renders.
+#[derive(Debug)]
+pub struct Telemetry {
+    pub ingest_requests: AtomicU64,
+    pub episodes_ingested: AtomicU64,
+    pub episodes_unchanged: AtomicU64,
+    pub episodes_deleted: AtomicU64,
+    /// Writes queued or in progress.
+    pub queue_depth: AtomicI64,
+    /// Refused or failed requests by error code.
+    pub errors: Mutex<BTreeMap<String, u64>>,
+    /// Time from a write's start to its version's publication.
+    pub recompute: Histogram,
+}
+
+impl Default for Telemetry {
+    fn default() -> Self {
+        Telemetry {
+            ingest_requests: AtomicU64::new(0),
+            episodes_ingested: AtomicU64::new(0),
+            episodes_unchanged: AtomicU64::new(0),
+            episodes_deleted: AtomicU64::new(0),
+            queue_depth: AtomicI64::new(0),
+            errors: Mutex::new(BTreeMap::new()),
+            recompute: Histogram::new(&[
+                0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0,
+            ]),
+        }
+    }
+}
+
+impl Telemetry {
+    /// Counts a refused or failed request under its error code.
+    pub fn error(&self, code: &str) {
+        if let Ok(mut m) = self.errors.lock() {
+            *m.entry(code.to_string()).or_default() += 1;
+        }
+    }
+}
+
+/// Published versions: the latest and a few past ones. The lock is held only to swap or
+/// clone `Arc`s, never during a recomputation.
+#[derive(Debug, Default)]
+struct Versions {
+    latest: Arc<Snapshot>,
+    /// Past versions still answerable by `?version=`, oldest first (the latest included).
+    kept: VecDeque<Arc<Snapshot>>,
+}
+
+/// What readers and the HTTP layer share with the writer.
+#[derive(Debug, Default)]
+struct Shared {
+    versions: RwLock<Versions>,
+    /// Writes queued or in progress per task: labels of such a task are not up to date.
+    pending: Mutex<HashMap<String, usize>>,
+    telemetry: Telemetry,
+}
+
+/// A past version lookup's outcome.
+pub enum PastVersion {
+    Found(Arc<Snapshot>),
+    /// Older than the oldest kept version.
+    Gone {
+        oldest_kept: u64,
+    },
+    /// Newer than the latest version.
+    Future,
+}
+
+/// How one episode of an ingest request fared.
+#[derive(Debug, Clone, Serialize)]
+pub struct IngestedEpisode {
+    pub episode_id: String,
+    /// `created`, or `unchanged` for an identical re-POST.
+    pub status: &'static str,
+    /// The corpus version in which the episode was included.
+    pub corpus_version: u64,
+}
+
+/// The answer to an ingest request.
+#[derive(Debug, Clone, Serialize)]
+pub struct IngestOutcome {
+    /// The corpus version that holds every episode of the request.
+    pub corpus_version: u64,
+    pub episodes: Vec<IngestedEpisode>,
+}
+
+/// The answer to a deletion.
+#[derive(Debug, Clone, Serialize)]
+pub struct DeleteOutcome {
+    pub episode_id: String,
+    pub corpus_version: u64,
+}
+
+/// Marks tasks as having a write in flight until dropped (after the writer published).
+struct PendingGuard {
+    shared: Arc<Shared>,
+    tasks: Vec<String>,
+}
+
+impl PendingGuard {
+    fn new(shared: &Arc<Shared>, tasks: Vec<String>) -> Self {
+        if let Ok(mut p) = shared.pending.lock() {
+            for t in &tasks {
+                *p.entry(t.clone()).or_default() += 1;
+            }
+        }
+        shared.telemetry.queue_depth.fetch_add(1, Ordering::Relaxed);
+        PendingGuard {
+            shared: Arc::clone(shared),
+            tasks,
+        }
+    }
+}
+
+impl Drop for PendingGuard {
+    fn drop(&mut self) {
+        if let Ok(mut p) = self.shared.pending.lock() {
+            for t in &self.tasks {
+                if let Some(n) = p.get_mut(t) {
+                    *n -= 1;
+                    if *n == 0 {
+                        p.remove(t);
+                    }
+                }
+            }
+        }
+        self.shared
+            .telemetry
+            .queue_depth
+            .fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+type Reply<T> = tokio::sync::oneshot::Sender<Result<T, CorpusError>>;
+
+enum Job {
+    Ingest {
+        /// Episodes with their 1-based line in an NDJSON body.
+        episodes: Vec<(Episode, Option<usize>)>,
+        reply: Reply<IngestOutcome>,
+        pending: PendingGuard,
+    },
+    Delete {
+        id: String,
+        reply: Reply<DeleteOutcome>,
+        pending: PendingGuard,
+    },
+}
+
+/// The handle the HTTP layer holds: submits writes, reads published versions.
+#[derive(Clone)]
+pub struct CorpusHandle {
+    tx: mpsc::Sender<Job>,
+    shared: Arc<Shared>,
+}
+
+/// How the writer runs.
+#[derive(Debug, Clone, Copy)]
+pub struct CorpusOptions {
+    pub params: Params,
+    pub threads: usize,
+    pub keep_versions: usize,
+}
+
+/// What start-up rebuilt.
+#[derive(Debug, Clone, Copy)]
+pub struct Startup {
+    pub episodes: usize,
+    pub frames: usize,
+    pub version: u64,
+    pub rebuild_secs: f64,
+}
+
+/// Starts the writer on the opened store: rebuilds every task's match state from the stored
+/// episodes (derived state is never persisted, so it cannot be stale), publishes the current
+/// version, then serves writes until every handle is dropped.
+pub fn start(
+    opened: Opened,
+    opts: CorpusOptions,
+) -> Result<(CorpusHandle, std::thread::JoinHandle<()>, Startup), CorpusError> {
+    let t0 = Instant::now();
+    let shared = Arc::new(Shared::default());
+    let mut writer = Writer::new(opened.store, opts, opened.version, Arc::clone(&shared));
+    let n = opened.episodes.len();
+    let mut touched = HashSet::new();
+    for stored in opened.episodes {
+        touched.insert(stored.episode.task.clone());
+        writer.add(stored);
+    }
+    writer.publish(&touched)?;
+    let frames = writer.frames();
+    let startup = Startup {
+        episodes: n,
+        frames,
+        version: writer.version,
+        rebuild_secs: t0.elapsed().as_secs_f64(),
+    };
+    let (tx, rx) = mpsc::channel();
+    let join = std::thread::Builder::new()
+        .name("urvc-writer".into())
+        .spawn(move || writer.run(rx))
+        .map_err(|e| {
+            CorpusError::Store(StoreError::Io {
+                path: "urvc-writer".into(),
+                what: "spawning thread".into(),
+                source: e,
+            })
+        })?;
+    Ok((CorpusHandle { tx, shared }, join, startup))
+}
+
+impl CorpusHandle {
+    /// The latest published version.
+    pub fn latest(&self) -> Arc<Snapshot> {
+        match self.shared.versions.read() {
+            Ok(v) => Arc::clone(&v.latest),
+            Err(p) => Arc::clone(&p.into_inner().latest),
+        }
+    }
+
+    /// A kept past (or the latest) version.
+    pub fn version(&self, v: u64) -> PastVersion {
+        let guard = match self.shared.versions.read() {
+            Ok(g) => g,
+            Err(p) => p.into_inner(),
+        };
+        if v > guard.latest.version {
+            return PastVersion::Future;
+        }
+        // Every version is published, so the newest kept snapshot at or below `v` is `v`.
+        match guard.kept.iter().rev().find(|s| s.version <= v) {
+            Some(s) if guard.kept.front().is_some_and(|f| f.version <= v) => {
+                PastVersion::Found(Arc::clone(s))
+            }
+            _ => PastVersion::Gone {
+                oldest_kept: guard
+                    .kept
+                    .front()
+                    .map_or(guard.latest.version, |s| s.version),
+            },
+        }
+    }
+
+    /// Whether no write touching `task` is queued or in progress.
+    pub fn task_settled(&self, task: &str) -> bool {
+        self.shared
+            .pending
+            .lock()
+            .is_ok_and(|p| !p.contains_key(task))
+    }
+
+    /// The shared counters.
+    pub fn telemetry(&self) -> &Telemetry {
+        &self.shared.telemetry
+    }
+
+    /// Ingests validated episodes (with their NDJSON lines) as one all-or-nothing write.
+    pub async fn ingest(
+        &self,
+        episodes: Vec<(Episode, Option<usize>)>,
+    ) -> Result<IngestOutcome, CorpusError> {
+        let mut tasks: Vec<String> = episodes.iter().map(|(e, _)| e.task.clone()).collect();
+        tasks.sort();
+        tasks.dedup();
+        let pending = PendingGuard::new(&self.shared, tasks);
+        let (reply, rx) = tokio::sync::oneshot::channel();
+        self.tx
+            .send(Job::Ingest {
+                episodes,
+                reply,
+                pending,
+            })
+            .map_err(|_| CorpusError::ShuttingDown)?;
+        rx.await.map_err(|_| CorpusError::ShuttingDown)?
+    }
+
+    /// Deletes a stored episode.
+    pub async fn delete(&self, id: String) -> Result<DeleteOutcome, CorpusError> {
+        let task = self
+            .latest()
+            .episodes
+            .get(&id)
+            .map(|e| e.task.clone())
+            .ok_or_else(|| CorpusError::NotFound(id.clone()))?;
+        let pending = PendingGuard::new(&self.shared, vec![task]);
+        let (reply, rx) = tokio::sync::oneshot::channel();
+        self.tx
+            .send(Job::Delete { id, reply, pending })
+            .map_err(|_| CorpusError::ShuttingDown)?;
+        rx.await.map_err(|_| CorpusError::ShuttingDown)?
+    }
+}
+
+/// A stored episode inside the writer, with its derived labels.
+struct Member {
+    episode: Episode,
+    g: Vec<f64>,
+    seq: u64,
+    corrected: Vec<f64>,
+    num_matches: Vec<u32>,
+    advantage: Vec<f64>,
+    info: Arc<EpisodeInfo>,
+}
+
+/// One task's state in the writer.
+#[derive(Default)]
+struct TaskState {
+    matches: MatchState,
+    /// Indexed by slot; `None` once deleted (slots are never reused).
+    members: Vec<Option<Member>>,
+    /// Slots in ingest order.
+    order: BTreeMap<u64, Slot>,
+    /// Frames whose matches changed since the last relabel, per slot.
+    dirty: HashMap<Slot, HashSet<u32>>,
+    /// Episodes whose advantages must be recomputed.
+    dirty_episodes: HashSet<Slot>,
+}
+
+struct Writer {
+    store: Store,
+    opts: CorpusOptions,
+    mp: MatchParams,
+    version: u64,
+    tasks: BTreeMap<String, TaskState>,
+    /// Live episode id → (task, slot).
+    by_id: HashMap<String, (String, Slot)>,
+    /// Each task's dimension and the episode that fixed it.
+    task_dim: HashMap<String, (usize, String)>,
+    infos: BTreeMap<u64, Arc<EpisodeInfo>>,
+    shared: Arc<Shared>,
+    scratch: Vec<PairScratch>,
+}
+
+impl Writer {
+    fn new(store: Store, opts: CorpusOptions, version: u64, shared: Arc<Shared>) -> Self {
+        Writer {
+            store,
+            mp: MatchParams::for_params(&opts.params, false),
+            opts,
+            version,
+            tasks: BTreeMap::new(),
+            by_id: HashMap::new(),
+            task_dim: HashMap::new(),
+            infos: BTreeMap::new(),
+            shared,
+            scratch: Vec::new(),
+        }
+    }
+
+    fn frames(&self) -> usize {
+        self.infos.values().map(|i| i.frames).sum()
+    }
+
+    fn run(mut self, rx: mpsc::Receiver<Job>) {
+        // Ends when every handle is gone: the HTTP server has stopped and drained, so the
+        // write in progress and every queued one are finished first.
+        for job in rx {
+            let t0 = Instant::now();
+            match job {
+                Job::Ingest {
+                    episodes,
+                    reply,
+                    pending,
+                } => {
+                    let r = self.ingest(episodes);
+                    if r.is_ok() {
+                        self.shared
+                            .telemetry
+                            .recompute
+                            .observe(t0.elapsed().as_secs_f64());
+                    }
+                    drop(pending);
+                    let _ = reply.send(r);
+                }
+                Job::Delete { id, reply, pending } => {
+                    let r = self.delete(&id);
+                    if r.is_ok() {
+                        self.shared
+                            .telemetry
+                            .recompute
+                            .observe(t0.elapsed().as_secs_f64());
+                    }
+                    drop(pending);
+                    let _ = reply.send(r);
+                }
+            }
+        }
+        tracing::info!(
+            version = self.version,
+            "writer stopped: every write is flushed"
+        );
+    }
+
+    fn ingest(
+        &mut self,
+        episodes: Vec<(Episode, Option<usize>)>,
+    ) -> Result<IngestOutcome, CorpusError> {
+        let at = |e: InputError, line: Option<usize>| match line {
+            Some(l) => e.at_line(l),
+            None => e,
+        };
+        // Check everything before anything is stored: the request is all-or-nothing.
+        let mut task_dim = self.task_dim.clone();
+        let mut seen: HashMap<&str, Option<usize>> = HashMap::new();
+        let mut outcome = Vec::with_capacity(episodes.len());
+        let mut fresh: Vec<(usize, u64)> = Vec::new();
+        for (i, (e, line)) in episodes.iter().enumerate() {
+            if let Some(first) = seen.insert(&e.id, *line) {
+                let where_ = first.map_or(String::new(), |l| format!("; first seen on line {l}"));
+                return Err(CorpusError::Input(at(
+                    InputError {
+                        kind: InputErrorKind::DuplicateEpisode,
+                        line: None,
+                        episode: Some(e.id.clone()),
+                        field: Some("episode_id".into()),
+                        frame: None,
+                        message: format!("duplicate episode_id in one request{where_}"),
+                    },
+                    *line,
+                )));
+            }
+            let hash = content_hash(e);
+            if let Some((task, slot)) = self.by_id.get(&e.id) {
+                let m = self.tasks[task].members[*slot as usize]
+                    .as_ref()
+                    .ok_or_else(|| CorpusError::NotFound(e.id.clone()))?;
+                if m.episode == *e {
+                    outcome.push(IngestedEpisode {
+                        episode_id: e.id.clone(),
+                        status: "unchanged",
+                        corpus_version: m.info.version_added,
+                    });
+                    continue;
+                }
+                return Err(CorpusError::Conflict {
+                    id: e.id.clone(),
+                    version: m.info.version_added,
+                });
+            }
+            check_task_dim(&mut task_dim, e).map_err(|err| CorpusError::Input(at(err, *line)))?;
+            fresh.push((i, hash));
+            outcome.push(IngestedEpisode {
+                episode_id: e.id.clone(),
+                status: "created",
+                corpus_version: 0,
+            });
+        }
+        self.shared
+            .telemetry
+            .episodes_unchanged
+            .fetch_add((episodes.len() - fresh.len()) as u64, Ordering::Relaxed);
+        if fresh.is_empty() {
+            let v = outcome
+                .iter()
+                .map(|o| o.corpus_version)
+                .max()
+                .unwrap_or(self.version);
+            return Ok(IngestOutcome {
+                corpus_version: v,
+                episodes: outcome,
+            });
+        }
+        let version = self.version + 1;
+        let batch: Vec<(&Episode, u64)> = fresh.iter().map(|&(i, h)| (&episodes[i].0, h)).collect();
+        let seqs = self.store.ingest(&batch, version)?;
+        // Durable from here on; the in-memory state follows.
+        self.version = version;
+        self.task_dim = task_dim;
+        let mut touched = HashSet::new();
+        let mut episodes: Vec<Option<Episode>> =
+            episodes.into_iter().map(|(e, _)| Some(e)).collect();
+        for (&(i, hash), seq) in fresh.iter().zip(seqs) {
+            let Some(episode) = episodes[i].take() else {
+                continue;
+            };
+            touched.insert(episode.task.clone());
+            self.add(StoredEpisode {
+                seq,
+                version_added: version,
+                content_hash: hash,
+                episode,
+            });
+        }
+        for o in &mut outcome {
+            if o.status == "created" {
+                o.corpus_version = version;
+            }
+        }
+        self.shared
+            .telemetry
+            .episodes_ingested
+            .fetch_add(fresh.len() as u64, Ordering::Relaxed);
+        self.publish(&touched)?;
+        Ok(IngestOutcome {
+            corpus_version: version,
+            episodes: outcome,
+        })
+    }
+
+    fn delete(&mut self, id: &str) -> Result<DeleteOutcome, CorpusError> {
+        let Some((task, slot)) = self.by_id.get(id).cloned() else {
+            return Err(CorpusError::NotFound(id.to_string()));
+        };
+        let version = self.version + 1;
+        if !self.store.delete(id, version)? {
+            return Err(CorpusError::NotFound(id.to_string()));
+        }
+        self.version = version;
+        self.by_id.remove(id);
+        let ts = self.tasks.entry(task.clone()).or_default();
+        // Every frame the deleted episode served loses that match: find them before removal.
+        let others: Vec<(Slot, usize)> = ts
+            .members
+            .iter()
+            .enumerate()
+            .filter_map(|(s, m)| m.as_ref().map(|m| (s as Slot, m.g.len())))
+            .filter(|&(s, _)| s != slot)
+            .collect();
+        for (other, n) in others {
+            for k in 0..n {
+                if ts
+                    .matches
+                    .matches(other, k)
+                    .iter()
+                    .any(|x| x.episode == slot)
+                {
+                    ts.dirty.entry(other).or_default().insert(k as u32);
+                }
+            }
+        }
+        ts.matches.remove_episode(slot);
+        if let Some(m) = ts.members[slot as usize].take() {
+            ts.order.remove(&m.seq);
+            self.infos.remove(&m.seq);
+        }
+        ts.dirty.remove(&slot);
+        ts.dirty_episodes.remove(&slot);
+        if ts.order.is_empty() {
+            self.tasks.remove(&task);
+            self.task_dim.remove(&task);
+        }
+        self.shared
+            .telemetry
+            .episodes_deleted
+            .fetch_add(1, Ordering::Relaxed);
+        let touched = HashSet::from([task]);
+        self.publish(&touched)?;
+        Ok(DeleteOutcome {
+            episode_id: id.to_string(),
+            corpus_version: version,
+        })
+    }
+
+    /// Adds a stored episode as the newest of its task: matches it against every earlier
+    /// episode (earlier as `a`), and marks the frames whose matches changed.
+    fn add(&mut self, stored: StoredEpisode) {
+        let StoredEpisode {
+            seq,
+            version_added,
+            content_hash,
+            episode,
+        } = stored;
+        self.task_dim
+            .entry(episode.task.clone())
+            .or_insert_with(|| (episode.dim, episode.id.clone()));
+        let info = Arc::new(EpisodeInfo {
+            episode_id: episode.id.clone(),
+            task: episode.task.clone(),
+            seq,
+            version_added,
+            frames: episode.len(),
+            num_frames: episode.num_frames,
+            dim: episode.dim,
+            content_hash: format!("{content_hash:016x}"),
+            has_progress_true: episode.progress_true.is_some(),
+            meta: episode.meta.clone(),
+        });
+        self.infos.insert(seq, Arc::clone(&info));
+        let ts = self.tasks.entry(episode.task.clone()).or_default();
+        let slot = ts.members.len() as Slot;
+        let n = episode.len();
+        ts.matches.insert_episode(slot, n);
+        let g = episode.time_labels();
+        let earlier: Vec<Slot> = ts.order.values().copied().collect();
+        let pairs = {
+            let b = EpisodeView {
+                embeddings: &episode.embeddings,
+                g: &g,
+                dim: episode.dim,
+            };
+            let views: Vec<EpisodeView<'_>> = earlier
+                .iter()
+                .filter_map(|&s| ts.members[s as usize].as_ref())
+                .map(|m| EpisodeView {
+                    embeddings: &m.episode.embeddings,
+                    g: &m.g,
+                    dim: m.episode.dim,
+                })
+                .collect();
+            match_against(&views, b, &self.mp, self.opts.threads, &mut self.scratch)
+        };
+        for (&a, pair) in earlier.iter().zip(&pairs) {
+            ts.matches.add_pair(a, slot, pair);
+            let mut changed = pair
+                .a_in_b
+                .iter()
+                .enumerate()
+                .filter(|(_, r)| r.is_some())
+                .map(|(k, _)| k as u32)
+                .peekable();
+            if changed.peek().is_some() {
+                ts.dirty.entry(a).or_default().extend(changed);
+            }
+        }
+        ts.dirty.insert(slot, (0..n as u32).collect());
+        ts.order.insert(seq, slot);
+        self.by_id
+            .insert(episode.id.clone(), (episode.task.clone(), slot));
+        ts.members.push(Some(Member {
+            corrected: g.clone(),
+            num_matches: vec![0; n],
+            advantage: vec![0.0; n],
+            episode,
+            g,
+            seq,
+            info,
+        }));
+    }
+
+    /// Relabels the touched tasks' dirty frames, and publishes the current version.
+    fn publish(&mut self, touched: &HashSet<String>) -> Result<(), CorpusError> {
+        let prev = self.latest();
+        let mut tasks = prev.tasks.clone();
+        for name in touched {
+            match self.tasks.get_mut(name) {
+                None => {
+                    tasks.remove(name);
+                }
+                Some(ts) => {
+                    let snap = relabel(name, ts, &self.opts.params, self.version);
+                    if let Ok(json) = serde_json::to_string(&snap.stats) {
+                        // Derived data: a failure here loses one history row, not an episode.
+                        if let Err(e) = self.store.record_stats(name, self.version, &json) {
+                            tracing::warn!(task = %name, "stats history not recorded: {e}");
+                        }
+                    }
+                    tasks.insert(name.clone(), Arc::new(snap));
+                }
+            }
+        }
+        let order: Vec<Arc<EpisodeInfo>> = self.infos.values().cloned().collect();
+        let episodes: HashMap<String, Arc<EpisodeInfo>> = order
+            .iter()
+            .map(|i| (i.episode_id.clone(), Arc::clone(i)))
+            .collect();
+        let snap = Arc::new(Snapshot {
+            version: self.version,
+            tasks,
+            frames: order.iter().map(|i| i.frames).sum(),
+            episodes: Arc::new(episodes),
+            order: Arc::new(order),
+        });
+        let mut v = match self.shared.versions.write() {
+            Ok(v) => v,
+            Err(p) => p.into_inner(),
+        };
+        v.latest = Arc::clone(&snap);
+        v.kept.push_back(snap);
+        while v.kept.len() > self.opts.keep_versions.max(1) {
+            v.kept.pop_front();
+        }
+        Ok(())
+    }
+
+    fn latest(&self) -> Arc<Snapshot> {
+        match self.shared.versions.read() {
+            Ok(v) => Arc::clone(&v.latest),
+            Err(p) => Arc::clone(&p.into_inner().latest),
+        }
+    }
+}
+
+/// Matches `b` against each of `earlier` (as `a`), on up to `threads` threads.
+fn match_against(
+    earlier: &[EpisodeView<'_>],
+    b: EpisodeView<'_>,
+    mp: &MatchParams,
+    threads: usize,
+    scratch: &mut Vec<PairScratch>,
+) -> Vec<PairMatches> {
+    let threads = threads.clamp(1, earlier.len().max(1));
+    if scratch.len() < threads {
+        scratch.resize_with(threads, PairScratch::default);
+    }
+    if threads == 1 {
+        let s = &mut scratch[0];
+        return earlier.iter().map(|&a| match_pair(a, b, mp, s)).collect();
+    }
+    // Each worker takes every `threads`-th episode; results are put back in order.
+    let mut parts: Vec<Vec<(usize, PairMatches)>> = Vec::new();
+    std::thread::scope(|sc| {
+        let handles: Vec<_> = scratch
+            .iter_mut()
+            .take(threads)
+            .enumerate()
+            .map(|(t, s)| {
+                sc.spawn(move || {
+                    (t..earlier.len())
+                        .step_by(threads)
+                        .map(|i| (i, match_pair(earlier[i], b, mp, s)))
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        for h in handles {
+            match h.join() {
+                Ok(p) => parts.push(p),
+                Err(e) => std::panic::resume_unwind(e),
+            }
+        }
+    });
+    let mut out: Vec<Option<PairMatches>> = (0..earlier.len()).map(|_| None).collect();
+    for (i, p) in parts.into_iter().flatten() {
+        out[i] = Some(p);
+    }
+    out.into_iter().map(Option::unwrap_or_default).collect()
+}
+
+/// A frame's new corrected label and match count: `(k, corrected, num_matches)`.
+type FrameUpdate = (u32, f64, u32);
+
+/// Recomputes a task's dirty frames, the advantages of the episodes holding them, the
+/// positive ranking and the stats, and returns the task's new snapshot.
+fn relabel(task: &str, ts: &mut TaskState, params: &Params, version: u64) -> TaskSnapshot {
+    let dirty = std::mem::take(&mut ts.dirty);
+    {
+        let members = &ts.members;
+        let rank = |s: Slot| members[s as usize].as_ref().map_or(u64::MAX, |m| m.seq);
+        let g_of = |s: Slot, k: u32| {
+            members[s as usize]
+                .as_ref()
+                .map_or(0.0, |m| m.g[k as usize])
+        };
+        let mut updates: Vec<(Slot, Vec<FrameUpdate>)> = Vec::with_capacity(dirty.len());
+        for (&slot, frames) in &dirty {
+            let Some(m) = members[slot as usize].as_ref() else {
+                continue;
+            };
+            let up = frames
+                .iter()
+                .map(|&k| {
+                    let used = used_matches(
+                        ts.matches.matches(slot, k as usize),
+                        params.rho,
+                        params.top_m,
+                        rank,
+                    );
+                    (
+                        k,
+                        corrected(m.g[k as usize], &used, g_of),
+                        used.len() as u32,
+                    )
+                })
+                .collect();
+            updates.push((slot, up));
+        }
+        for (slot, up) in updates {
+            if let Some(m) = ts.members[slot as usize].as_mut() {
+                for (k, c, n) in up {
+                    m.corrected[k as usize] = c;
+                    m.num_matches[k as usize] = n;
+                }
+                ts.dirty_episodes.insert(slot);
+            }
+        }
+    }
+    for slot in std::mem::take(&mut ts.dirty_episodes) {
+        if let Some(m) = ts.members[slot as usize].as_mut() {
+            m.advantage = advantage(&m.corrected, params.horizon);
+        }
+    }
+    let members: Vec<&Member> = ts
+        .order
+        .values()
+        .filter_map(|&s| ts.members[s as usize].as_ref())
+        .collect();
+    let advs: Vec<&[f64]> = members.iter().map(|m| m.advantage.as_slice()).collect();
+    let positive = positive_labels(&advs, params.positive_frac);
+    let labels: Vec<Labels> = members
+        .iter()
+        .zip(positive)
+        .map(|(m, p)| Labels {
+            episode_id: m.episode.id.clone(),
+            task: task.to_string(),
+            corpus_version: version,
+            frame_index: m.episode.frame_index.clone(),
+            g: m.g.clone(),
+            corrected: m.corrected.clone(),
+            advantage: m.advantage.clone(),
+            positive: p,
+            num_matches: m.num_matches.clone(),
+        })
+        .collect();
+    let best_kept: Vec<Vec<f64>> = ts
+        .order
+        .values()
+        .map(|&s| ts.matches.best_kept(s))
+        .collect();
+    let views: Vec<metrics::EpisodeView<'_>> = labels
+        .iter()
+        .zip(&members)
+        .zip(&best_kept)
+        .map(|((l, m), bk)| metrics::EpisodeView {
+            g: &l.g,
+            corrected: &l.corrected,
+            advantage: &l.advantage,
+            num_matches: &l.num_matches,
+            best_kept: bk,
+            best_any: None,
+            progress_true: m.episode.progress_true.as_deref(),
+        })
+        .collect();
+    let stats = metrics::task_stats(task, &views, params, version);
+    let labels = labels
+        .into_iter()
+        .zip(&members)
+        .map(|(l, m)| {
+            (
+                l.episode_id.clone(),
+                Arc::new(LabelsEntry {
+                    labels: l,
+                    seq: m.seq,
+                    json: OnceLock::new(),
+                }),
+            )
+        })
+        .collect();
+    TaskSnapshot {
+        task: task.to_string(),
+        version,
+        labels,
+        stats,
+    }
+}

@@ -1,0 +1,159 @@
+//! Append-only vector segments: each episode's normalised f32 embeddings, little-endian, one
+//! after another in `segments/NNNNNN.vec`. Appends are fsynced before the episode row that
+//! points at them is committed, so a crash can leave only unreferenced bytes at a segment's
+//! end, which [`Segments::open`] trims.
+
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use memmap2::Mmap;
+
+use super::StoreError;
+
+/// A segment is closed for appends once it reaches this size, so no file grows without bound.
+pub const SEGMENT_BYTES: u64 = 1 << 30;
+
+/// The segment directory and the file appends go to.
+pub struct Segments {
+    dir: PathBuf,
+    active: u32,
+    file: File,
+    len: u64,
+}
+
+/// Where an append landed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Extent {
+    pub segment: u32,
+    pub offset: u64,
+}
+
+fn seg_path(dir: &Path, id: u32) -> PathBuf {
+    dir.join(format!("{id:06}.vec"))
+}
+
+fn io_err(path: &Path, what: &str, e: std::io::Error) -> StoreError {
+    StoreError::Io {
+        path: path.to_path_buf(),
+        what: what.to_string(),
+        source: e,
+    }
+}
+
+impl Segments {
+    /// Opens the directory. `referenced_end(id)` gives the end of the last vectors any row of
+    /// segment `id` points at (0 when none); bytes past it are orphans of a crash between the
+    /// vector fsync and the row commit, and are cut off. Returns the trimmed byte count too.
+    pub fn open(
+        dir: &Path,
+        referenced_end: impl Fn(u32) -> Result<u64, StoreError>,
+    ) -> Result<(Segments, u64), StoreError> {
+        std::fs::create_dir_all(dir).map_err(|e| io_err(dir, "creating", e))?;
+        let mut ids: Vec<u32> = Vec::new();
+        for entry in std::fs::read_dir(dir).map_err(|e| io_err(dir, "listing", e))? {
+            let entry = entry.map_err(|e| io_err(dir, "listing", e))?;
+            let name = entry.file_name();
+            let name = name.to_string_lossy();
+            if let Some(id) = name
+                .strip_suffix(".vec")
+                .and_then(|s| s.parse::<u32>().ok())
+            {
+                ids.push(id);
+            }
+        }
+        ids.sort_unstable();
+        let mut trimmed = 0u64;
+        for &id in &ids {
+            let path = seg_path(dir, id);
+            let len = std::fs::metadata(&path)
+                .map_err(|e| io_err(&path, "reading", e))?
+                .len();
+            let end = referenced_end(id)?;
+            if end > len {
+                return Err(StoreError::Corrupt(format!(
+                    "segment {} is {len} bytes but rows point up to byte {end}",
+                    path.display()
+                )));
+            }
+            if len > end {
+                let f = OpenOptions::new()
+                    .write(true)
+                    .open(&path)
+                    .map_err(|e| io_err(&path, "opening", e))?;
+                f.set_len(end).map_err(|e| io_err(&path, "trimming", e))?;
+                f.sync_all().map_err(|e| io_err(&path, "syncing", e))?;
+                trimmed += len - end;
+            }
+        }
+        let active = ids.last().copied().unwrap_or(1);
+        let (file, len) = open_append(dir, active)?;
+        Ok((
+            Segments {
+                dir: dir.to_path_buf(),
+                active,
+                file,
+                len,
+            },
+            trimmed,
+        ))
+    }
+
+    /// Appends `bytes` and fsyncs them; returns where they are.
+    pub fn append(&mut self, bytes: &[u8]) -> Result<Extent, StoreError> {
+        if self.len > 0 && self.len + bytes.len() as u64 > SEGMENT_BYTES {
+            let next = self.active + 1;
+            let (file, len) = open_append(&self.dir, next)?;
+            self.active = next;
+            self.file = file;
+            self.len = len;
+        }
+        let path = seg_path(&self.dir, self.active);
+        let offset = self.len;
+        if let Err(e) = self
+            .file
+            .write_all(bytes)
+            .and_then(|()| self.file.sync_data())
+        {
+            // A partial write leaves bytes no row points at; learn the real length so the
+            // next append's offset is right (the leftovers are trimmed or ignored).
+            self.len = self.file.metadata().map_or(self.len, |m| m.len());
+            return Err(io_err(&path, "appending to", e));
+        }
+        self.len += bytes.len() as u64;
+        Ok(Extent {
+            segment: self.active,
+            offset,
+        })
+    }
+
+    /// Maps segment `id` for reading.
+    pub fn map(&self, id: u32) -> Result<Mmap, StoreError> {
+        let path = seg_path(&self.dir, id);
+        let f = File::open(&path).map_err(|e| io_err(&path, "opening", e))?;
+        // SAFETY: segments are append-only and this process is their only writer (the data
+        // directory is locked); mapped bytes below the referenced end never change.
+        unsafe { Mmap::map(&f) }.map_err(|e| io_err(&path, "mapping", e))
+    }
+}
+
+fn open_append(dir: &Path, id: u32) -> Result<(File, u64), StoreError> {
+    let path = seg_path(dir, id);
+    let existed = path.exists();
+    let file = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+        .map_err(|e| io_err(&path, "opening", e))?;
+    let len = file
+        .metadata()
+        .map_err(|e| io_err(&path, "reading", e))?
+        .len();
+    if !existed {
+        // The new file's directory entry must be durable before a row points into it.
+        File::open(dir)
+            .and_then(|d| d.sync_all())
+            .map_err(|e| io_err(dir, "syncing", e))?;
+    }
+    Ok((file, len))
+}
