@@ -44,6 +44,8 @@ pub enum ServeError {
 pub struct AppState {
     pub corpus: CorpusHandle,
     pub token: Option<String>,
+    /// Largest accepted request body (also enforced by the body limit layer).
+    pub max_body_bytes: usize,
     pub history: Mutex<HistoryReader>,
     pub started: Instant,
 }
@@ -125,6 +127,7 @@ pub async fn serve(
     let state = Arc::new(AppState {
         corpus: corpus.clone(),
         token: config.server.token.clone(),
+        max_body_bytes: config.server.max_body_bytes,
         history: Mutex::new(history),
         started: Instant::now(),
     });

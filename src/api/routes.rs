@@ -27,6 +27,10 @@ pub fn router(state: Arc<AppState>, max_body_bytes: usize) -> Router {
         .route("/v1/episodes/{id}", axum::routing::delete(delete_episode))
         .route_layer(middleware::from_fn_with_state(
             Arc::clone(&state),
+            reject_oversize,
+        ))
+        .route_layer(middleware::from_fn_with_state(
+            Arc::clone(&state),
             require_token,
         ));
     let reads = Router::new()
@@ -99,13 +103,32 @@ async fn require_token(State(s): Shared, req: Request, next: Next) -> Response {
     next.run(req).await
 }
 
-fn body_error(r: &BytesRejection) -> ApiError {
+fn too_large(limit: usize) -> ApiError {
+    ApiError::new(
+        StatusCode::PAYLOAD_TOO_LARGE,
+        "payload_too_large",
+        format!("the request body exceeds server.max_body_bytes ({limit} bytes); split an NDJSON batch, send embeddings as `embeddings_b64` (f16 halves the size), or raise URVC_MAX_BODY_BYTES"),
+    )
+}
+
+/// Refuses a body whose declared length is over the limit before reading any of it (the
+/// body limit layer alone would read up to the limit first, and a client still uploading
+/// would not see the answer until it finished).
+async fn reject_oversize(State(s): Shared, req: Request, next: Next) -> Response {
+    let declared = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > s.max_body_bytes as u64) {
+        return too_large(s.max_body_bytes).into_response();
+    }
+    next.run(req).await
+}
+
+fn body_error(r: &BytesRejection, limit: usize) -> ApiError {
     if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
-        ApiError::new(
-            StatusCode::PAYLOAD_TOO_LARGE,
-            "payload_too_large",
-            "the request body exceeds server.max_body_bytes; split an NDJSON batch, send embeddings as `embeddings_b64` (f16 halves the size), or raise URVC_MAX_BODY_BYTES",
-        )
+        too_large(limit)
     } else {
         ApiError::new(r.status(), "bad_body", r.body_text())
     }
@@ -159,7 +182,7 @@ async fn post_episodes(
         .telemetry()
         .ingest_requests
         .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let body = body.map_err(|r| body_error(&r))?;
+    let body = body.map_err(|r| body_error(&r, s.max_body_bytes))?;
     let ndjson = headers
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())

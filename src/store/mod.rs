@@ -449,3 +449,56 @@ impl HistoryReader {
             .is_some())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{validate, EpisodeRecord};
+    use std::io::Write;
+
+    fn episode(id: &str) -> Episode {
+        validate(EpisodeRecord {
+            episode_id: id.into(),
+            embeddings: Some(vec![vec![1.0, 2.0], vec![0.5, -1.0], vec![3.0, 0.0]]),
+            meta: Some(serde_json::json!({"rig": 3})),
+            progress_true: Some(vec![0.0, 0.5, 1.0]),
+            ..EpisodeRecord::default()
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn orphan_vectors_after_a_crash_are_trimmed_and_rows_survive() {
+        let dir = std::env::temp_dir().join(format!("urvc-store-test-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let (a, b) = (episode("a"), episode("b"));
+        {
+            let mut s = Store::open(&dir).unwrap().store;
+            s.ingest(&[(&a, content_hash(&a))], 1).unwrap();
+            s.ingest(&[(&b, content_hash(&b))], 2).unwrap();
+            assert!(s.delete("a", 3).unwrap());
+            assert!(!s.delete("a", 4).unwrap());
+        }
+        // A crash after the vectors' fsync but before the row's commit leaves bytes that no
+        // row points at.
+        let seg = dir.join("segments/000001.vec");
+        let len = std::fs::metadata(&seg).unwrap().len();
+        std::fs::OpenOptions::new()
+            .append(true)
+            .open(&seg)
+            .unwrap()
+            .write_all(&[7u8; 20])
+            .unwrap();
+        let opened = Store::open(&dir).unwrap();
+        assert_eq!(opened.orphan_bytes, 20);
+        assert_eq!(std::fs::metadata(&seg).unwrap().len(), len);
+        assert_eq!(opened.version, 3);
+        assert_eq!(opened.episodes.len(), 1);
+        assert_eq!(opened.episodes[0].episode, b);
+        assert_eq!(opened.episodes[0].seq, 2);
+        // A second process on the same directory is refused while this one holds it.
+        assert!(matches!(Store::open(&dir), Err(StoreError::Locked(_))));
+        drop(opened);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
