@@ -39,13 +39,21 @@ fn wrong_dimension_names_frame_and_expected_dimension() {
 fn non_finite_component_is_refused() {
     // 1e39 does not fit an f32: refused where it stands.
     let e = refuse(r#"{"episode_id":"ep1","embeddings":[[1,0],[1e39,0]]}"#);
-    assert_names(&e, InputErrorKind::BadJson, &["\"ep1\"", "embeddings[1]", "out of range"]);
+    assert_names(
+        &e,
+        InputErrorKind::BadJson,
+        &["\"ep1\"", "embeddings[1]", "out of range"],
+    );
     // An f16 infinity (0x7C00) in base64.
     let inf = base64::engine::general_purpose::STANDARD.encode([0x00, 0x3C, 0x00, 0x7C]);
     let e = refuse(&format!(
         r#"{{"episode_id":"ep3","embeddings_b64":"{inf}","dtype":"f16","dim":1}}"#
     ));
-    assert_names(&e, InputErrorKind::BadEmbedding, &["\"ep3\"", "frame 1", "inf"]);
+    assert_names(
+        &e,
+        InputErrorKind::BadEmbedding,
+        &["\"ep3\"", "frame 1", "inf"],
+    );
     let nan = b64_f32(&[1.0, 0.0, f32::NAN, 1.0]);
     let e = refuse(&format!(
         r#"{{"episode_id":"ep2","embeddings_b64":"{nan}","dtype":"f32","dim":2}}"#

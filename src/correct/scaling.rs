@@ -56,6 +56,7 @@ pub fn scaling_study(
                 coverage_any: true,
                 corpus_version: 0,
                 threads,
+                ..RunOptions::default()
             };
             let res = correct_task(task, &subset, params, opts, &mut |_| {});
             let st = &res.stats;
