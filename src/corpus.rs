@@ -450,6 +450,7 @@ struct Member {
     corrected: Vec<f64>,
     num_matches: Vec<u32>,
     advantage: Vec<f64>,
+    best_kept: Vec<f64>,
     info: Arc<EpisodeInfo>,
 }
 
@@ -462,7 +463,7 @@ struct TaskState {
     /// Slots in ingest order.
     order: BTreeMap<u64, Slot>,
     /// Frames whose matches changed since the last relabel, per slot.
-    dirty: HashMap<Slot, HashSet<u32>>,
+    dirty: HashMap<Slot, Vec<u32>>,
     /// Episodes whose advantages must be recomputed.
     dirty_episodes: HashSet<Slot>,
 }
@@ -613,7 +614,9 @@ impl Writer {
         }
         let version = self.version + 1;
         let batch: Vec<(&Episode, u64)> = fresh.iter().map(|&(i, h)| (&episodes[i].0, h)).collect();
+        let t0 = Instant::now();
         let seqs = self.store.ingest(&batch, version)?;
+        let t_store = t0.elapsed();
         // Durable from here on; the in-memory state follows.
         self.version = version;
         self.task_dim = task_dim;
@@ -641,7 +644,16 @@ impl Writer {
             .telemetry
             .episodes_ingested
             .fetch_add(fresh.len() as u64, Ordering::Relaxed);
+        let t_match = t0.elapsed();
         self.publish(&touched)?;
+        tracing::debug!(
+            version,
+            episodes = fresh.len(),
+            store_ms = t_store.as_secs_f64() * 1e3,
+            match_ms = (t_match - t_store).as_secs_f64() * 1e3,
+            label_ms = (t0.elapsed() - t_match).as_secs_f64() * 1e3,
+            "ingest applied"
+        );
         Ok(IngestOutcome {
             corpus_version: version,
             episodes: outcome,
@@ -675,7 +687,7 @@ impl Writer {
                     .iter()
                     .any(|x| x.episode == slot)
                 {
-                    ts.dirty.entry(other).or_default().insert(k as u32);
+                    ts.dirty.entry(other).or_default().push(k as u32);
                 }
             }
         }
@@ -771,6 +783,7 @@ impl Writer {
             corrected: g.clone(),
             num_matches: vec![0; n],
             advantage: vec![0.0; n],
+            best_kept: vec![f64::NEG_INFINITY; n],
             episode,
             g,
             seq,
@@ -788,7 +801,8 @@ impl Writer {
                     tasks.remove(name);
                 }
                 Some(ts) => {
-                    let snap = relabel(name, ts, &self.opts.params, self.version);
+                    let snap =
+                        relabel(name, ts, &self.opts.params, self.version, self.opts.threads);
                     if let Ok(json) = serde_json::to_string(&snap.stats) {
                         // Derived data: a failure here loses one history row, not an episode.
                         if let Err(e) = self.store.record_stats(name, self.version, &json) {
@@ -877,51 +891,105 @@ fn match_against(
     out.into_iter().map(Option::unwrap_or_default).collect()
 }
 
-/// A frame's new corrected label and match count: `(k, corrected, num_matches)`.
-type FrameUpdate = (u32, f64, u32);
+/// A frame's recomputed labels.
+struct FrameUpdate {
+    k: u32,
+    corrected: f64,
+    num_matches: u32,
+    /// Best kept similarity (`-inf` if none): what coverage is read off.
+    best_kept: f64,
+}
 
 /// Recomputes a task's dirty frames, the advantages of the episodes holding them, the
 /// positive ranking and the stats, and returns the task's new snapshot.
-fn relabel(task: &str, ts: &mut TaskState, params: &Params, version: u64) -> TaskSnapshot {
-    let dirty = std::mem::take(&mut ts.dirty);
+fn relabel(
+    task: &str,
+    ts: &mut TaskState,
+    params: &Params,
+    version: u64,
+    threads: usize,
+) -> TaskSnapshot {
+    let dirty: Vec<(Slot, Vec<u32>)> = std::mem::take(&mut ts.dirty)
+        .into_iter()
+        .filter(|(s, _)| ts.members[*s as usize].is_some())
+        .map(|(s, mut frames)| {
+            frames.sort_unstable();
+            frames.dedup();
+            (s, frames)
+        })
+        .collect();
     {
-        let members = &ts.members;
-        let rank = |s: Slot| members[s as usize].as_ref().map_or(u64::MAX, |m| m.seq);
-        let g_of = |s: Slot, k: u32| {
-            members[s as usize]
-                .as_ref()
-                .map_or(0.0, |m| m.g[k as usize])
-        };
-        let mut updates: Vec<(Slot, Vec<FrameUpdate>)> = Vec::with_capacity(dirty.len());
-        for (&slot, frames) in &dirty {
-            let Some(m) = members[slot as usize].as_ref() else {
-                continue;
-            };
-            let up = frames
+        // Flat per-slot arrays: the match sort's tie order and the time labels are read
+        // millions of times, and chasing each member's struct for them costs cache misses.
+        let rank_of: Vec<u64> = ts
+            .members
+            .iter()
+            .map(|m| m.as_ref().map_or(u64::MAX, |m| m.seq))
+            .collect();
+        let g_of_slot: Vec<&[f64]> = ts
+            .members
+            .iter()
+            .map(|m| m.as_ref().map_or(&[][..], |m| m.g.as_slice()))
+            .collect();
+        let matches = &ts.matches;
+        let compute = |(slot, frames): &(Slot, Vec<u32>)| -> Vec<FrameUpdate> {
+            let rank = |s: Slot| rank_of[s as usize];
+            let g_of = |s: Slot, k: u32| g_of_slot[s as usize][k as usize];
+            let own = g_of_slot[*slot as usize];
+            frames
                 .iter()
                 .map(|&k| {
-                    let used = used_matches(
-                        ts.matches.matches(slot, k as usize),
-                        params.rho,
-                        params.top_m,
-                        rank,
-                    );
-                    (
+                    let all = matches.matches(*slot, k as usize);
+                    let used = used_matches(all, params.rho, params.top_m, rank);
+                    FrameUpdate {
                         k,
-                        corrected(m.g[k as usize], &used, g_of),
-                        used.len() as u32,
-                    )
+                        corrected: corrected(own[k as usize], &used, g_of),
+                        num_matches: used.len() as u32,
+                        best_kept: all.iter().map(|x| x.sim).fold(f64::NEG_INFINITY, f64::max),
+                    }
                 })
-                .collect();
-            updates.push((slot, up));
-        }
-        for (slot, up) in updates {
-            if let Some(m) = ts.members[slot as usize].as_mut() {
-                for (k, c, n) in up {
-                    m.corrected[k as usize] = c;
-                    m.num_matches[k as usize] = n;
+                .collect()
+        };
+        let work: usize = dirty.iter().map(|(_, f)| f.len()).sum();
+        let threads = if work < 4096 { 1 } else { threads.max(1) };
+        let updates: Vec<Vec<FrameUpdate>> = if threads == 1 {
+            dirty.iter().map(compute).collect()
+        } else {
+            // Interleaved shares of the dirty episodes; results are put back in order.
+            let mut out: Vec<Vec<FrameUpdate>> = (0..dirty.len()).map(|_| Vec::new()).collect();
+            std::thread::scope(|sc| {
+                let handles: Vec<_> = (0..threads)
+                    .map(|t| {
+                        let (dirty, compute) = (&dirty, &compute);
+                        sc.spawn(move || {
+                            (t..dirty.len())
+                                .step_by(threads)
+                                .map(|i| (i, compute(&dirty[i])))
+                                .collect::<Vec<_>>()
+                        })
+                    })
+                    .collect();
+                for h in handles {
+                    match h.join() {
+                        Ok(part) => {
+                            for (i, u) in part {
+                                out[i] = u;
+                            }
+                        }
+                        Err(e) => std::panic::resume_unwind(e),
+                    }
                 }
-                ts.dirty_episodes.insert(slot);
+            });
+            out
+        };
+        for ((slot, _), up) in dirty.iter().zip(updates) {
+            if let Some(m) = ts.members[*slot as usize].as_mut() {
+                for u in up {
+                    m.corrected[u.k as usize] = u.corrected;
+                    m.num_matches[u.k as usize] = u.num_matches;
+                    m.best_kept[u.k as usize] = u.best_kept;
+                }
+                ts.dirty_episodes.insert(*slot);
             }
         }
     }
@@ -952,21 +1020,15 @@ fn relabel(task: &str, ts: &mut TaskState, params: &Params, version: u64) -> Tas
             num_matches: m.num_matches.clone(),
         })
         .collect();
-    let best_kept: Vec<Vec<f64>> = ts
-        .order
-        .values()
-        .map(|&s| ts.matches.best_kept(s))
-        .collect();
     let views: Vec<metrics::EpisodeView<'_>> = labels
         .iter()
         .zip(&members)
-        .zip(&best_kept)
-        .map(|((l, m), bk)| metrics::EpisodeView {
+        .map(|(l, m)| metrics::EpisodeView {
             g: &l.g,
             corrected: &l.corrected,
             advantage: &l.advantage,
             num_matches: &l.num_matches,
-            best_kept: bk,
+            best_kept: &m.best_kept,
             best_any: None,
             progress_true: m.episode.progress_true.as_deref(),
         })

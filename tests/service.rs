@@ -621,3 +621,29 @@ fn readers_during_ingest_never_see_a_torn_version() {
         assert_labels_match(&l, &batch[&l.episode_id]);
     }
 }
+
+#[test]
+fn demo_seeds_a_corpus_through_the_http_ingest_path() {
+    let tmp = tempdir();
+    let server = Server::start(tmp.path(), &[], &["--demo"]);
+    let t0 = std::time::Instant::now();
+    while server.get("/healthz").1["episodes"] != 24 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "the demo did not seed 24 episodes: {}",
+            server.log()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let l = server.labels("synth-7-00000");
+    assert_eq!(l.task, "demo_fold");
+    assert!(
+        l.num_matches.iter().any(|&n| n > 0),
+        "demo episodes match each other"
+    );
+    let (s, v) = server.get("/v1/stats?task=demo_fold");
+    assert_eq!(s, 200);
+    assert_eq!(v["episodes"], 24);
+    let (s, _) = server.get("/");
+    assert_eq!(s, 200, "the dashboard page");
+}
