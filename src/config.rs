@@ -113,6 +113,7 @@ impl EngineConfig {
             top_m: self.top_m,
             horizon: self.horizon,
             positive_frac: self.positive_frac,
+            ..Params::default()
         }
     }
 

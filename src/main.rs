@@ -189,6 +189,22 @@ struct EngineArgs {
     /// Worker threads for the similarity products [default: the machine's cores].
     #[arg(long)]
     threads: Option<usize>,
+    /// Beyond the paper: ρ becomes this quantile of the task's per-(frame, episode) best
+    /// in-band similarities [default: off, ρ as given].
+    #[arg(long, help_heading = "Options beyond the paper (off by default)")]
+    rho_quantile: Option<f64>,
+    /// Beyond the paper: keep only episodes whose match is within δ of the frame's best match.
+    #[arg(long, help_heading = "Options beyond the paper (off by default)")]
+    delta: Option<f64>,
+    /// Beyond the paper: similarity-weighted mean, weights exp((s − s_max)/T) [default: plain mean].
+    #[arg(long, help_heading = "Options beyond the paper (off by default)")]
+    temperature: Option<f64>,
+    /// Beyond the paper: subtract the task's mean embedding before similarity.
+    #[arg(long, help_heading = "Options beyond the paper (off by default)")]
+    center: bool,
+    /// Beyond the paper: whiten the task's embeddings (centre, unit variance per principal axis).
+    #[arg(long, help_heading = "Options beyond the paper (off by default)")]
+    whiten: bool,
 }
 
 impl EngineArgs {
@@ -199,6 +215,13 @@ impl EngineArgs {
             top_m: self.top_m,
             horizon: self.horizon,
             positive_frac: self.positive_frac,
+            refine: urvc::model::Refine {
+                rho_quantile: self.rho_quantile,
+                delta: self.delta,
+                temperature: self.temperature,
+                center: self.center,
+                whiten: self.whiten,
+            },
         };
         p.validate().map_err(BadInput)?;
         let Engine::Exact = self.engine;
@@ -256,6 +279,10 @@ struct SynthArgs {
     /// Scale of per-frame noise.
     #[arg(long, default_value_t = 0.15)]
     noise: f64,
+    /// Weight of a component shared by every frame of the task (a common scene); large values
+    /// make every pair of frames similar, as generic embeddings do when progress is small.
+    #[arg(long, default_value_t = 0.0)]
+    shared: f64,
     /// Keep every s-th recorded frame (frame_index/num_frames then describe the recording).
     #[arg(long, default_value_t = 1)]
     frame_step: usize,
@@ -324,6 +351,17 @@ fn run(cli: Cli) -> Result<()> {
                 }
             }
             let res = correct(&episodes, &params, true, engine.threads())?;
+            for t in &res.tasks {
+                if let Some(d) = &t.stats.diagnostics {
+                    eprintln!(
+                        "task {:?}: informative: {} — {}",
+                        t.task, d.informative, d.reason
+                    );
+                    for w in &d.warnings {
+                        eprintln!("task {:?}: warning: {w}", t.task);
+                    }
+                }
+            }
             write_lines(Path::new("-"), |w| {
                 for t in &res.tasks {
                     if pretty {
@@ -422,6 +460,7 @@ fn run(cli: Cli) -> Result<()> {
                 progress_weight: a.progress_weight,
                 appearance: a.appearance,
                 noise: a.noise,
+                shared: a.shared,
                 frame_step: a.frame_step,
                 with_truth: !a.no_truth,
             };
@@ -518,6 +557,7 @@ fn correct(
     bar.set_message("correcting");
     let opts = RunOptions {
         coverage_any,
+        diagnostics: coverage_any,
         corpus_version: 0,
         threads,
         ..RunOptions::default()

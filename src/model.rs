@@ -132,6 +132,8 @@ pub struct Params {
     pub horizon: f64,
     /// Share `q` of a task's frames labelled positive.
     pub positive_frac: f64,
+    /// Options beyond the paper, all off by default (then the labels are exactly SPEC §2's).
+    pub refine: Refine,
 }
 
 impl Default for Params {
@@ -142,7 +144,34 @@ impl Default for Params {
             top_m: None,
             horizon: 0.05,
             positive_frac: 0.2,
+            refine: Refine::default(),
         }
+    }
+}
+
+/// Options beyond the paper. Each is off by default; with all off the labels are bit for bit
+/// those of SPEC §2. They are batch options (`urvc correct`/`stats`): centring and a quantile
+/// threshold depend on the whole task, which an incremental service does not have in advance.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Refine {
+    /// Threshold relative to the data: `ρ` becomes this quantile of the task's per-(frame,
+    /// other episode) best in-band similarities (e.g. 0.8 keeps the top 20% of them).
+    pub rho_quantile: Option<f64>,
+    /// Keep only the episodes whose representative is within `δ` of the frame's best match.
+    pub delta: Option<f64>,
+    /// Similarity-weighted mean with weights `exp((s − s_max) / T)` instead of the plain mean.
+    pub temperature: Option<f64>,
+    /// Subtract the task's mean embedding (and renormalise) before similarity.
+    pub center: bool,
+    /// Whiten the task's embeddings (centre, then unit variance along each principal axis).
+    pub whiten: bool,
+}
+
+impl Refine {
+    /// Whether every option is off.
+    pub fn is_off(&self) -> bool {
+        *self == Refine::default()
     }
 }
 
@@ -169,6 +198,22 @@ impl Params {
                 "positive_frac must lie in [0, 1], got {}",
                 self.positive_frac
             ));
+        }
+        let r = &self.refine;
+        if let Some(q) = r.rho_quantile {
+            if !(q.is_finite() && (0.0..=1.0).contains(&q)) {
+                return Err(format!("rho_quantile must lie in [0, 1], got {q}"));
+            }
+        }
+        if let Some(d) = r.delta {
+            if !(d.is_finite() && d >= 0.0) {
+                return Err(format!("delta must be a finite number ≥ 0, got {d}"));
+            }
+        }
+        if let Some(t) = r.temperature {
+            if !(t.is_finite() && t > 0.0) {
+                return Err(format!("temperature must be a finite number > 0, got {t}"));
+            }
         }
         Ok(())
     }

@@ -5,13 +5,14 @@
 //! length varies). A frame's embedding is
 //!
 //! ```text
-//! f = normalise( w · φ(p) + a · A_e + σ · ε )
+//! f = normalise( w · φ(p) + a · A_e + c · C + σ · ε )
 //! ```
 //!
 //! where `φ` is a smooth random curve through embedding space shared by the task (a sum of a
 //! few random sinusoids in `p`, of unit mean square), `A_e` a per-episode appearance offset
-//! (lighting, garment colour), `ε` per-frame noise, and `w`, `a`, `σ` the knobs
-//! [`SynthConfig::progress_weight`], [`SynthConfig::appearance`], [`SynthConfig::noise`].
+//! (lighting, garment colour), `C` a unit vector common to the task (the scene), `ε` per-frame
+//! noise, and `w`, `a`, `c`, `σ` the knobs [`SynthConfig::progress_weight`],
+//! [`SynthConfig::appearance`], [`SynthConfig::shared`], [`SynthConfig::noise`].
 //!
 //! How to get the regime you want:
 //! - *time is a good proxy*: `slip_rate = 0`, `stall_rate = 0`, `speed_jitter = 0`: progress is
@@ -21,7 +22,11 @@
 //! - *embeddings informative of progress*: `progress_weight` large against `appearance` and
 //!   `noise` (the default 1.0 vs 0.25 and 0.15 gives same-progress cross-episode cosine ≈ 0.92).
 //! - *embeddings uninformative*: `progress_weight = 0`: similarity then says nothing of
-//!   progress, and the correction is averaging noise.
+//!   progress. With a large `shared` (e.g. 3) every pair of frames is also above ρ, the
+//!   failure the diagnostics exist for: coverage near 100%, and the correction averages
+//!   time labels.
+//! - *weakly informative*: a large `shared` with a small `progress_weight` (e.g. 3 and 0.3):
+//!   cosine ≥ 0.95 everywhere, with progress a small part of it (a cube a few pixels wide).
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -61,6 +66,9 @@ pub struct SynthConfig {
     pub appearance: f64,
     /// Scale `σ` of per-frame noise (default 0.15).
     pub noise: f64,
+    /// Weight `c` of a unit vector shared by every frame of the task (a common scene;
+    /// default 0). Large values make every pair of frames similar whatever their progress.
+    pub shared: f64,
     /// Keep every `s`-th recorded frame; `frame_index` and `num_frames` describe the
     /// recording (default 1).
     pub frame_step: usize,
@@ -84,6 +92,7 @@ impl Default for SynthConfig {
             progress_weight: 1.0,
             appearance: 0.25,
             noise: 0.15,
+            shared: 0.0,
             frame_step: 1,
             with_truth: true,
         }
@@ -206,6 +215,11 @@ pub fn generate(cfg: &SynthConfig) -> Vec<EpisodeRecord> {
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let dim = cfg.dim.max(1);
     let curve = ProgressCurve::new(&mut rng, dim);
+    let shared: Vec<f64> = {
+        let v: Vec<f64> = (0..dim).map(|_| StandardNormal.sample(&mut rng)).collect();
+        let n = v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+        v.into_iter().map(|x| cfg.shared * x / n).collect()
+    };
     let step = cfg.frame_step.max(1);
     let mut phi = vec![0.0f64; dim];
     (0..cfg.episodes)
@@ -229,7 +243,8 @@ pub fn generate(cfg: &SynthConfig) -> Vec<EpisodeRecord> {
                 let row: Vec<f32> = (0..dim)
                     .map(|d| {
                         let n: f64 = StandardNormal.sample(&mut rng);
-                        (cfg.progress_weight * phi[d] + appearance[d] + noise_scale * n) as f32
+                        (cfg.progress_weight * phi[d] + appearance[d] + shared[d] + noise_scale * n)
+                            as f32
                     })
                     .collect();
                 embeddings.push(row);

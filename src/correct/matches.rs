@@ -147,3 +147,44 @@ pub fn corrected(own_g: f64, used: &[Match], g_of: impl Fn(Slot, u32) -> f64) ->
         used.iter().map(|m| g_of(m.episode, m.k)).sum::<f64>() / used.len() as f64
     }
 }
+
+/// The matches a frame uses under `params`, options beyond the paper included: those reaching
+/// `ρ`, then (with `δ`) those within `δ` of the best of them, then (with a cap) the `m` most
+/// similar. With every option off it is [`used_matches`].
+pub fn select_matches(
+    matches: &[Match],
+    params: &crate::model::Params,
+    rank: impl Fn(Slot) -> u64,
+) -> Vec<Match> {
+    let mut used = used_matches(matches, params.rho, None, rank);
+    if let (Some(d), Some(best)) = (params.refine.delta, used.first().map(|m| m.sim)) {
+        used.retain(|m| m.sim >= best - d);
+    }
+    if let Some(m) = params.top_m {
+        used.truncate(m);
+    }
+    used
+}
+
+/// Corrected progress with an optional temperature: weights `exp((s − s_max) / T)` over the
+/// used matches instead of the plain mean. Without one it is [`corrected`].
+pub fn corrected_weighted(
+    own_g: f64,
+    used: &[Match],
+    temperature: Option<f64>,
+    g_of: impl Fn(Slot, u32) -> f64,
+) -> f64 {
+    let Some(t) = temperature else {
+        return corrected(own_g, used, g_of);
+    };
+    let Some(s_max) = used.iter().map(|m| m.sim).reduce(f64::max) else {
+        return own_g;
+    };
+    let (mut num, mut den) = (0.0, 0.0);
+    for m in used {
+        let w = ((m.sim - s_max) / t).exp();
+        num += w * g_of(m.episode, m.k);
+        den += w;
+    }
+    num / den
+}

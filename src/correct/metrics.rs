@@ -66,6 +66,9 @@ pub struct TaskStats {
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub ground_truth: Option<GroundTruth>,
     pub params: Params,
+    /// Whether the correction is informative (computed by batch runs that ask for it).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub diagnostics: Option<super::diagnostics::Diagnostics>,
 }
 
 /// The key of a coverage threshold: two decimals at least (`0.90`), three when needed.
@@ -157,6 +160,7 @@ pub fn task_stats(
         mean_matches: matches as f64 / nf,
         ground_truth: ground_truth(episodes, params.horizon),
         params: *params,
+        diagnostics: None,
     }
 }
 
@@ -265,10 +269,11 @@ pub fn mean_std(v: &[f64]) -> (f64, f64) {
     if v.is_empty() {
         return (f64::NAN, f64::NAN);
     }
-    let m = v.iter().sum::<f64>() / v.len() as f64;
-    if v.len() < 2 {
-        return (m, 0.0);
+    // Identical values have no spread, exactly (a rounded mean would leave 1e-16).
+    if v.iter().all(|&x| x == v[0]) {
+        return (v[0], 0.0);
     }
+    let m = v.iter().sum::<f64>() / v.len() as f64;
     let var = v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (v.len() - 1) as f64;
     (m, var.sqrt())
 }

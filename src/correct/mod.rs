@@ -3,6 +3,8 @@
 //! - [`exact`]: matching two episodes in both directions by blocked GEMM (the reference).
 //! - [`matches`]: per-frame match state that grows and shrinks by whole episodes.
 //! - [`advantage`]: horizon advantage and the top-`q` positive labels.
+//! - [`diagnostics`]: whether a task's correction is informative, and why.
+//! - [`refine`]: options beyond the paper that transform embeddings (centring, whitening).
 //! - [`metrics`]: SPEC §3's metrics and the ground-truth measures.
 //! - [`scaling`]: the scaling study over seeded random subsets.
 //!
@@ -10,16 +12,18 @@
 //! episode at a time through [`exact::match_pair`] and [`matches::MatchState`].
 
 pub mod advantage;
+pub mod diagnostics;
 pub mod exact;
 pub mod matches;
 pub mod metrics;
+pub mod refine;
 pub mod scaling;
 
 use std::collections::HashMap;
 
 use crate::model::{Episode, Labels, Params};
 use exact::{match_pair, EpisodeView, MatchParams, PairScratch};
-use matches::{corrected, used_matches, MatchState, Slot};
+use matches::{corrected_weighted, select_matches, MatchState, Slot};
 use metrics::TaskStats;
 
 /// Why a corpus cannot be corrected.
@@ -88,6 +92,8 @@ pub struct RunOptions {
     pub corpus_version: u64,
     /// Worker threads for the pair products (0 or 1: this thread only).
     pub threads: usize,
+    /// Compute the diagnostics (similarity distributions, specificity, null test, verdict).
+    pub diagnostics: bool,
 }
 
 /// Corrects every task of a corpus. Episodes are in ingest order. `progress(done, total)` is
@@ -144,11 +150,15 @@ pub fn correct_task(
     progress: &mut dyn FnMut(u64),
 ) -> TaskResult {
     let g: Vec<Vec<f64>> = episodes.iter().map(|e| e.time_labels()).collect();
+    let refine = params.refine;
+    let transformed =
+        (refine.center || refine.whiten).then(|| refine::transform(episodes, refine.whiten));
     let views: Vec<EpisodeView<'_>> = episodes
         .iter()
+        .enumerate()
         .zip(&g)
-        .map(|(e, g)| EpisodeView {
-            embeddings: &e.embeddings,
+        .map(|((i, e), g)| EpisodeView {
+            embeddings: transformed.as_ref().map_or(&e.embeddings, |t| &t[i]),
             g,
             dim: e.dim,
         })
@@ -165,8 +175,34 @@ pub fn correct_task(
         .flat_map(|a| (a + 1..n).map(move |b| (a, b)))
         .collect();
     let pair_at = |k: usize| pair_list[k];
-    let mp = MatchParams::for_params(params, opts.coverage_any);
+    let mut mp = MatchParams::for_params(params, opts.coverage_any);
+    if refine.rho_quantile.is_some() {
+        // ρ is known only once every similarity is: keep everything, scored exactly.
+        mp.keep = -1.0;
+        mp.exact_scores = true;
+    }
+    // Similarity samples for the diagnostics and the quantile threshold.
+    let sample = opts.diagnostics || refine.rho_quantile.is_some();
+    let mut frame_best: Vec<Vec<f32>> = if sample {
+        views
+            .iter()
+            .map(|v| vec![f32::NEG_INFINITY; v.len()])
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let mut episode_best: Vec<f32> = Vec::new();
     let mut record = |a: usize, b: usize, pair: &exact::PairMatches| {
+        if sample {
+            for (x, side) in [(a, &pair.a_best_band), (b, &pair.b_best_band)] {
+                for (k, &v) in side.iter().enumerate() {
+                    if v > f32::NEG_INFINITY {
+                        episode_best.push(v);
+                        frame_best[x][k] = frame_best[x][k].max(v);
+                    }
+                }
+            }
+        }
         work.episode_pairs += 1;
         work.band_pairs += pair.band_pairs;
         work.computed_pairs += pair.computed_pairs;
@@ -214,7 +250,22 @@ pub fn correct_task(
         });
     }
     let slots: Vec<Slot> = (0..views.len() as Slot).collect();
-    let results = label_episodes(&state, &slots, &g, params, u64::from);
+    let mut effective = *params;
+    if let Some(q) = refine.rho_quantile {
+        // Everything in band was kept and scored in f64: the quantile is over exact scores,
+        // so "≥ ρ" keeps exactly the share asked for, ties included.
+        let mut sims: Vec<f64> = slots
+            .iter()
+            .flat_map(|&s| (0..g[s as usize].len()).map(move |k| (s, k)))
+            .flat_map(|(s, k)| state.matches(s, k).iter().map(|m| m.sim))
+            .collect();
+        if !sims.is_empty() {
+            let at = ((sims.len() - 1) as f64 * q).round() as usize;
+            let (_, v, _) = sims.select_nth_unstable_by(at, f64::total_cmp);
+            effective.rho = *v;
+        }
+    }
+    let (results, used) = label_inner(&state, &slots, &g, &effective, u64::from, opts.diagnostics);
     let labels: Vec<Labels> = episodes
         .iter()
         .zip(results)
@@ -247,7 +298,34 @@ pub fn correct_task(
             progress_true: e.progress_true.as_deref(),
         })
         .collect();
-    let stats = metrics::task_stats(task, &metric_views, params, opts.corpus_version);
+    let mut stats = metrics::task_stats(task, &metric_views, params, opts.corpus_version);
+    if opts.diagnostics {
+        let inputs: Vec<diagnostics::EpisodeInput<'_>> = labels
+            .iter()
+            .zip(&used)
+            .enumerate()
+            .map(|(s, (l, u))| diagnostics::EpisodeInput {
+                slot: s as Slot,
+                g: &l.g,
+                corrected: &l.corrected,
+                used: u,
+            })
+            .collect();
+        let mut fb: Vec<f32> = frame_best
+            .iter()
+            .flatten()
+            .copied()
+            .filter(|v| *v > f32::NEG_INFINITY)
+            .collect();
+        stats.diagnostics = Some(diagnostics::diagnose(
+            &inputs,
+            &|s| g.get(s as usize).map(Vec::as_slice),
+            params.tau,
+            effective.rho,
+            &mut fb,
+            &mut episode_best,
+        ));
+    }
     TaskResult {
         task: task.to_string(),
         labels,
@@ -276,23 +354,47 @@ pub fn label_episodes(
     params: &Params,
     rank: impl Fn(Slot) -> u64 + Copy,
 ) -> Vec<EpisodeLabels> {
+    label_inner(state, slots, g, params, rank, false).0
+}
+
+/// [`label_episodes`], and with `keep_used` the matches each frame used.
+#[allow(clippy::type_complexity)]
+fn label_inner(
+    state: &MatchState,
+    slots: &[Slot],
+    g: &[Vec<f64>],
+    params: &Params,
+    rank: impl Fn(Slot) -> u64 + Copy,
+    keep_used: bool,
+) -> (Vec<EpisodeLabels>, Vec<Vec<Vec<matches::Match>>>) {
     let max_slot = slots.iter().copied().max().map_or(0, |s| s as usize + 1);
     let mut pos = vec![usize::MAX; max_slot];
     for (i, &s) in slots.iter().enumerate() {
         pos[s as usize] = i;
     }
     let g_of = |s: Slot, k: u32| g[pos[s as usize]][k as usize];
+    let mut all_used = Vec::new();
     let mut out: Vec<EpisodeLabels> = slots
         .iter()
         .zip(g)
         .map(|(&s, gs)| {
             let mut c = Vec::with_capacity(gs.len());
             let mut nm = Vec::with_capacity(gs.len());
+            let mut ep_used = Vec::new();
             for (k, &gk) in gs.iter().enumerate() {
-                let used = used_matches(state.matches(s, k), params.rho, params.top_m, rank);
-                c.push(corrected(gk, &used, g_of));
+                let used = select_matches(state.matches(s, k), params, rank);
+                c.push(corrected_weighted(
+                    gk,
+                    &used,
+                    params.refine.temperature,
+                    g_of,
+                ));
                 nm.push(used.len() as u32);
+                if keep_used {
+                    ep_used.push(used);
+                }
             }
+            all_used.push(ep_used);
             let r = advantage::advantage(&c, params.horizon);
             EpisodeLabels {
                 g: gs.clone(),
@@ -308,5 +410,5 @@ pub fn label_episodes(
     for (e, p) in out.iter_mut().zip(positive) {
         e.positive = p;
     }
-    out
+    (out, all_used)
 }
