@@ -319,7 +319,10 @@ pub struct Startup {
     pub episodes: usize,
     pub frames: usize,
     pub version: u64,
+    /// Time until labels could be served.
     pub rebuild_secs: f64,
+    /// Labels came from the file a clean shutdown saved (match state rebuilt behind them).
+    pub from_saved_labels: bool,
 }
 
 /// Starts the writer on the opened store: rebuilds every task's match state from the stored
@@ -331,33 +334,224 @@ pub fn start(
 ) -> Result<(CorpusHandle, std::thread::JoinHandle<()>, Startup), CorpusError> {
     let t0 = Instant::now();
     let shared = Arc::new(Shared::default());
-    let mut writer = Writer::new(opened.store, opts, opened.version, Arc::clone(&shared));
+    let dir = opened.store.dir().to_path_buf();
     let n = opened.episodes.len();
-    let mut touched = HashSet::new();
-    for stored in opened.episodes {
-        touched.insert(stored.episode.task.clone());
-        writer.add(stored);
-    }
-    writer.publish(&touched)?;
-    let frames = writer.frames();
+    let frames = opened.episodes.iter().map(|e| e.episode.len()).sum();
+    let version = opened.version;
+    let saved = load_saved_labels(&dir, version, &opts.params, &opened.episodes);
+    let from_saved = saved.is_some();
+    let mut writer = Writer::new(opened.store, opts, version, Arc::clone(&shared));
+    let episodes = opened.episodes;
+    let rebuild = move |writer: &mut Writer| -> Result<(), CorpusError> {
+        let mut touched = HashSet::new();
+        for stored in episodes {
+            touched.insert(stored.episode.task.clone());
+            writer.add(stored);
+        }
+        writer.publish(&touched)
+    };
+    let (tx, rx) = mpsc::channel();
+    let spawn = |body: Box<dyn FnOnce() + Send>| {
+        std::thread::Builder::new()
+            .name("urvc-writer".into())
+            .spawn(body)
+            .map_err(|e| {
+                CorpusError::Store(StoreError::Io {
+                    path: "urvc-writer".into(),
+                    what: "spawning thread".into(),
+                    source: e,
+                })
+            })
+    };
+    let join = match saved {
+        // The labels saved at the last clean shutdown are those of this very version: serve
+        // them now, and rebuild the match state (needed only by the next write) behind them.
+        // Writes that arrive meanwhile wait in the queue.
+        Some(snapshot) => {
+            publish_snapshot(&shared, Arc::new(snapshot), opts.keep_versions);
+            spawn(Box::new(move || {
+                let t = Instant::now();
+                if let Err(e) = rebuild(&mut writer) {
+                    tracing::error!("rebuilding the match state failed: {e}");
+                    return;
+                }
+                tracing::info!(
+                    secs = format!("{:.3}", t.elapsed().as_secs_f64()),
+                    "match state rebuilt behind the saved labels; writes are applied from now on"
+                );
+                writer.run(rx);
+            }))?
+        }
+        // After a crash (or a parameter change) the saved labels are stale: recompute them
+        // before the service answers anything.
+        None => {
+            rebuild(&mut writer)?;
+            spawn(Box::new(move || writer.run(rx)))?
+        }
+    };
     let startup = Startup {
         episodes: n,
         frames,
-        version: writer.version,
+        version,
         rebuild_secs: t0.elapsed().as_secs_f64(),
+        from_saved_labels: from_saved,
     };
-    let (tx, rx) = mpsc::channel();
-    let join = std::thread::Builder::new()
-        .name("urvc-writer".into())
-        .spawn(move || writer.run(rx))
-        .map_err(|e| {
-            CorpusError::Store(StoreError::Io {
-                path: "urvc-writer".into(),
-                what: "spawning thread".into(),
-                source: e,
-            })
-        })?;
     Ok((CorpusHandle { tx, shared }, join, startup))
+}
+
+/// Name of the labels file written at a clean shutdown.
+const SAVED_LABELS: &str = "labels-at-shutdown.json";
+
+/// What a clean shutdown leaves: the derived labels and stats of its last version.
+#[derive(Serialize, serde::Deserialize)]
+struct SavedLabels {
+    corpus_version: u64,
+    params: Params,
+    tasks: Vec<SavedTask>,
+}
+
+#[derive(Serialize, serde::Deserialize)]
+struct SavedTask {
+    task: String,
+    version: u64,
+    stats: TaskStats,
+    /// In ingest order.
+    labels: Vec<Labels>,
+    seqs: Vec<u64>,
+}
+
+/// Saves the latest version's labels (write to a temporary file, fsync, rename), so that
+/// the next start can serve them before its match state is rebuilt.
+fn save_labels(dir: &std::path::Path, snap: &Snapshot, params: &Params) -> std::io::Result<()> {
+    let tasks = snap
+        .tasks
+        .values()
+        .map(|t| {
+            let mut entries: Vec<&Arc<LabelsEntry>> = t.labels.values().collect();
+            entries.sort_by_key(|e| e.seq);
+            SavedTask {
+                task: t.task.clone(),
+                version: t.version,
+                stats: t.stats.clone(),
+                seqs: entries.iter().map(|e| e.seq).collect(),
+                labels: entries.into_iter().map(|e| e.labels.clone()).collect(),
+            }
+        })
+        .collect();
+    let saved = SavedLabels {
+        corpus_version: snap.version,
+        params: *params,
+        tasks,
+    };
+    let tmp = dir.join(format!("{SAVED_LABELS}.tmp"));
+    {
+        let f = std::fs::File::create(&tmp)?;
+        let mut w = std::io::BufWriter::new(f);
+        serde_json::to_writer(&mut w, &saved).map_err(std::io::Error::other)?;
+        let f = w.into_inner().map_err(|e| e.into_error())?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, dir.join(SAVED_LABELS))?;
+    std::fs::File::open(dir)?.sync_all()
+}
+
+/// The saved labels, if they belong to exactly this corpus version and these parameters and
+/// cover exactly the stored episodes; else `None` (they are then recomputed).
+fn load_saved_labels(
+    dir: &std::path::Path,
+    version: u64,
+    params: &Params,
+    episodes: &[StoredEpisode],
+) -> Option<Snapshot> {
+    let text = std::fs::read(dir.join(SAVED_LABELS)).ok()?;
+    let saved: SavedLabels = match serde_json::from_slice(&text) {
+        Ok(s) => s,
+        Err(e) => {
+            tracing::warn!("ignoring unreadable {SAVED_LABELS}: {e}");
+            return None;
+        }
+    };
+    if saved.corpus_version != version || saved.params != *params {
+        return None;
+    }
+    let infos: BTreeMap<u64, Arc<EpisodeInfo>> = episodes
+        .iter()
+        .map(|e| (e.seq, Arc::new(info_of(e))))
+        .collect();
+    let by_seq: HashMap<u64, &StoredEpisode> = episodes.iter().map(|e| (e.seq, e)).collect();
+    let mut tasks = BTreeMap::new();
+    let mut covered = 0;
+    for t in saved.tasks {
+        let mut labels = HashMap::new();
+        for (l, seq) in t.labels.into_iter().zip(t.seqs) {
+            let e = by_seq.get(&seq)?;
+            if e.episode.id != l.episode_id || e.episode.len() != l.corrected.len() {
+                return None;
+            }
+            covered += 1;
+            labels.insert(
+                l.episode_id.clone(),
+                Arc::new(LabelsEntry {
+                    labels: l,
+                    seq,
+                    json: OnceLock::new(),
+                }),
+            );
+        }
+        tasks.insert(
+            t.task.clone(),
+            Arc::new(TaskSnapshot {
+                task: t.task,
+                version: t.version,
+                labels,
+                stats: t.stats,
+            }),
+        );
+    }
+    if covered != episodes.len() {
+        return None;
+    }
+    let order: Vec<Arc<EpisodeInfo>> = infos.into_values().collect();
+    Some(Snapshot {
+        version,
+        tasks,
+        frames: order.iter().map(|i| i.frames).sum(),
+        episodes: Arc::new(
+            order
+                .iter()
+                .map(|i| (i.episode_id.clone(), Arc::clone(i)))
+                .collect(),
+        ),
+        order: Arc::new(order),
+    })
+}
+
+fn info_of(stored: &StoredEpisode) -> EpisodeInfo {
+    let e = &stored.episode;
+    EpisodeInfo {
+        episode_id: e.id.clone(),
+        task: e.task.clone(),
+        seq: stored.seq,
+        version_added: stored.version_added,
+        frames: e.len(),
+        num_frames: e.num_frames,
+        dim: e.dim,
+        content_hash: format!("{:016x}", stored.content_hash),
+        has_progress_true: e.progress_true.is_some(),
+        meta: e.meta.clone(),
+    }
+}
+
+fn publish_snapshot(shared: &Shared, snap: Arc<Snapshot>, keep: usize) {
+    let mut v = match shared.versions.write() {
+        Ok(v) => v,
+        Err(p) => p.into_inner(),
+    };
+    v.latest = Arc::clone(&snap);
+    v.kept.push_back(snap);
+    while v.kept.len() > keep.max(1) {
+        v.kept.pop_front();
+    }
 }
 
 impl CorpusHandle {
@@ -499,10 +693,6 @@ impl Writer {
         }
     }
 
-    fn frames(&self) -> usize {
-        self.infos.values().map(|i| i.frames).sum()
-    }
-
     fn run(mut self, rx: mpsc::Receiver<Job>) {
         // Ends when every handle is gone: the HTTP server has stopped and drained, so the
         // write in progress and every queued one are finished first.
@@ -537,10 +727,16 @@ impl Writer {
                 }
             }
         }
-        tracing::info!(
-            version = self.version,
-            "writer stopped: every write is flushed"
-        );
+        let latest = self.latest();
+        match save_labels(self.store.dir(), &latest, &self.opts.params) {
+            Ok(()) => tracing::info!(
+                version = self.version,
+                "writer stopped: every write is flushed, labels saved for a fast restart"
+            ),
+            Err(e) => tracing::warn!(
+                "writer stopped; labels not saved ({e}): the next start recomputes them"
+            ),
+        }
     }
 
     fn ingest(
@@ -717,27 +913,11 @@ impl Writer {
     /// Adds a stored episode as the newest of its task: matches it against every earlier
     /// episode (earlier as `a`), and marks the frames whose matches changed.
     fn add(&mut self, stored: StoredEpisode) {
-        let StoredEpisode {
-            seq,
-            version_added,
-            content_hash,
-            episode,
-        } = stored;
+        let info = Arc::new(info_of(&stored));
+        let StoredEpisode { seq, episode, .. } = stored;
         self.task_dim
             .entry(episode.task.clone())
             .or_insert_with(|| (episode.dim, episode.id.clone()));
-        let info = Arc::new(EpisodeInfo {
-            episode_id: episode.id.clone(),
-            task: episode.task.clone(),
-            seq,
-            version_added,
-            frames: episode.len(),
-            num_frames: episode.num_frames,
-            dim: episode.dim,
-            content_hash: format!("{content_hash:016x}"),
-            has_progress_true: episode.progress_true.is_some(),
-            meta: episode.meta.clone(),
-        });
         self.infos.insert(seq, Arc::clone(&info));
         let ts = self.tasks.entry(episode.task.clone()).or_default();
         let slot = ts.members.len() as Slot;
@@ -825,15 +1005,7 @@ impl Writer {
             episodes: Arc::new(episodes),
             order: Arc::new(order),
         });
-        let mut v = match self.shared.versions.write() {
-            Ok(v) => v,
-            Err(p) => p.into_inner(),
-        };
-        v.latest = Arc::clone(&snap);
-        v.kept.push_back(snap);
-        while v.kept.len() > self.opts.keep_versions.max(1) {
-            v.kept.pop_front();
-        }
+        publish_snapshot(&self.shared, snap, self.opts.keep_versions);
         Ok(())
     }
 

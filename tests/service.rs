@@ -197,7 +197,7 @@ fn clean_restart_serves_labels_at_once() {
     let before: Vec<Labels> = all.iter().map(|r| server.labels(&r.episode_id)).collect();
     let version = server.version();
     assert!(server.terminate(), "SIGTERM must exit 0");
-    let server = Server::start(tmp.path(), &[], &[]);
+    let server = Server::start(tmp.path(), &[("RUST_LOG", "info")], &[]);
     // The first answers after start are the full labels: derived state is rebuilt before the
     // service listens.
     assert_eq!(server.version(), version);
@@ -209,9 +209,46 @@ fn clean_restart_serves_labels_at_once() {
         assert_labels_match(&l, b);
         assert_eq!(l.corpus_version, b.corpus_version);
     }
+    assert!(
+        server.log().contains("saved at the last clean shutdown"),
+        "a clean restart serves the saved labels: {}",
+        server.log()
+    );
     let (s, v) = server.get("/v1/stats/history?task=fold");
     assert_eq!(s, 200);
     assert!(!v["history"].as_array().expect("history").is_empty());
+    // Writes after the restart go through the rebuilt match state and still equal batch.
+    let extra = urvc::synth::generate(&urvc::synth::SynthConfig {
+        episodes: 2,
+        frames: 20,
+        dim: 16,
+        seed: 99,
+        task: "fold".into(),
+        ..urvc::synth::SynthConfig::default()
+    });
+    let extra: Vec<EpisodeRecord> = extra
+        .into_iter()
+        .map(|mut r| {
+            r.episode_id = format!("late-{}", r.episode_id);
+            r
+        })
+        .collect();
+    let refs: Vec<&EpisodeRecord> = extra.iter().collect();
+    assert_eq!(server.post_ndjson(&refs).0, 201);
+    assert_eq!(server.delete(&all[2].episode_id).0, 200);
+    let mut everything = all.clone();
+    everything.extend(extra.iter().cloned());
+    let mut order: Vec<String> = all.iter().map(|r| r.episode_id.clone()).collect();
+    order.extend(extra.iter().map(|r| r.episode_id.clone()));
+    order.retain(|id| id != &all[2].episode_id);
+    assert_server_matches_batch(&server, tmp.path(), &everything, &order, None);
+    // After a kill -9 the saved labels are stale (older version): recomputed before serving.
+    server.kill9();
+    let server = Server::start(tmp.path(), &[("RUST_LOG", "info")], &[]);
+    assert!(server
+        .log()
+        .contains("derived state recomputed from the store"));
+    assert_server_matches_batch(&server, tmp.path(), &everything, &order, None);
 }
 
 /// Asserts an error answer: status, code, a message naming `culprit`.

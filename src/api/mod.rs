@@ -110,13 +110,23 @@ pub async fn serve(
     })
     .await
     .map_err(|e| ServeError::Io(std::io::Error::other(e)))??;
-    tracing::info!(
-        episodes = startup.episodes,
-        frames = startup.frames,
-        corpus_version = startup.version,
-        secs = format!("{:.3}", startup.rebuild_secs),
-        "derived state rebuilt from the store"
-    );
+    if startup.from_saved_labels {
+        tracing::info!(
+            episodes = startup.episodes,
+            frames = startup.frames,
+            corpus_version = startup.version,
+            secs = format!("{:.3}", startup.rebuild_secs),
+            "labels served from the file saved at the last clean shutdown; the match state is rebuilt in the background"
+        );
+    } else {
+        tracing::info!(
+            episodes = startup.episodes,
+            frames = startup.frames,
+            corpus_version = startup.version,
+            secs = format!("{:.3}", startup.rebuild_secs),
+            "derived state recomputed from the store"
+        );
+    }
     let history = HistoryReader::open(&config.server.data_dir)?;
     if config.server.token.is_none() {
         tracing::warn!(
