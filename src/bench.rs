@@ -141,32 +141,45 @@ pub fn bench_exact(cfg: &ExactBenchConfig) -> ExactBenchReport {
     let refs: Vec<&Episode> = corpus.iter().collect();
     let frames: usize = corpus.iter().map(Episode::len).sum();
 
-    let t = Instant::now();
-    let res = correct_task(
-        "bench",
-        &refs,
-        &cfg.params,
-        RunOptions::default(),
-        &mut |_| {},
-    );
-    let correction_seconds = t.elapsed().as_secs_f64();
-    let flops = res.work.band_pairs as f64 * 2.0 * cfg.dim as f64;
+    // The baseline: one GEMM shape the size of a large tile, repeated to the same FLOP count
+    // as the correction, half before and half after it, so both see the same machine.
+    let flops = refs
+        .iter()
+        .enumerate()
+        .flat_map(|(a, ea)| refs[a + 1..].iter().map(move |eb| (ea, eb)))
+        .map(|(ea, eb)| {
+            crate::correct::exact::band_pair_count(
+                &ea.time_labels(),
+                &eb.time_labels(),
+                cfg.params.tau,
+            )
+        })
+        .sum::<u64>() as f64
+        * 2.0
+        * cfg.dim as f64;
+    let (m, n, k) = (1024, 1024, cfg.dim);
+    let repeats = ((flops / (2.0 * (m * n * k) as f64)).round() as usize).clamp(2, 400);
+    let bracket = |par: Par| plain_gemm_gflops(m, n, k, repeats / 2, par);
+    let timed = |opts: RunOptions| {
+        let t = Instant::now();
+        let r = correct_task("bench", &refs, &cfg.params, opts, &mut |_| {});
+        (t.elapsed().as_secs_f64(), r)
+    };
+
+    let before = bracket(Par::Seq);
+    let (correction_seconds, res) = timed(RunOptions::default());
+    let gemm_gflops = (before + bracket(Par::Seq)) / 2.0;
     let correction_gflops = flops / correction_seconds / 1e9;
-    let threaded = RunOptions {
+
+    let par = Par::rayon(cfg.threads);
+    let before = bracket(par);
+    let (threaded_seconds, res_t) = timed(RunOptions {
         threads: cfg.threads,
         ..RunOptions::default()
-    };
-    let t = Instant::now();
-    let res_t = correct_task("bench", &refs, &cfg.params, threaded, &mut |_| {});
-    let threaded_seconds = t.elapsed().as_secs_f64();
-    let threaded_gflops = flops / threaded_seconds / 1e9;
+    });
+    let gemm_threaded_gflops = (before + bracket(par)) / 2.0;
     let same = res_t.labels == res.labels;
-
-    // The baseline: one GEMM shape the size of a large tile, repeated to the same FLOP count.
-    let (m, n, k) = (1024, 1024, cfg.dim);
-    let repeats = ((flops / (2.0 * (m * n * k) as f64)).round() as usize).clamp(1, 400);
-    let gemm_gflops = plain_gemm_gflops(m, n, k, repeats, Par::Seq);
-    let gemm_threaded_gflops = plain_gemm_gflops(m, n, k, repeats, Par::rayon(cfg.threads));
+    let threaded_gflops = flops / threaded_seconds / 1e9;
 
     let sub = &refs[..cfg.naive_episodes.min(refs.len())];
     let t = Instant::now();
@@ -204,4 +217,149 @@ pub fn bench_exact(cfg: &ExactBenchConfig) -> ExactBenchReport {
         naive_scaled_seconds,
         speedup_over_naive: naive_scaled_seconds / correction_seconds,
     }
+}
+
+/// One line of `urvc bench options`: a labelling variant on one synthetic regime.
+#[derive(Debug, Clone, Serialize)]
+pub struct OptionsRow {
+    pub regime: String,
+    pub variant: String,
+    pub spearman: Option<f64>,
+    pub voc: Option<f64>,
+    pub mae: f64,
+    pub regression_precision: Option<f64>,
+    pub regression_recall: Option<f64>,
+    pub informative: Option<bool>,
+}
+
+/// The regimes of `urvc bench options`: name and synth knobs (progress weight, shared scene).
+pub const OPTION_REGIMES: [(&str, f64, f64); 3] = [
+    ("informative (w=1, shared=0)", 1.0, 0.0),
+    ("weak (w=0.1, shared=3)", 0.1, 3.0),
+    ("uninformative (w=0, shared=3)", 0.0, 3.0),
+];
+
+/// The variants of `urvc bench options`: the paper's default and each option beyond it.
+pub fn option_variants() -> Vec<(&'static str, crate::model::Refine)> {
+    use crate::model::Refine;
+    let r = Refine::default;
+    vec![
+        ("paper default", r()),
+        (
+            "rho_quantile 0.9",
+            Refine {
+                rho_quantile: Some(0.9),
+                ..r()
+            },
+        ),
+        (
+            "delta 0.005",
+            Refine {
+                delta: Some(0.005),
+                ..r()
+            },
+        ),
+        (
+            "temperature 0.005",
+            Refine {
+                temperature: Some(0.005),
+                ..r()
+            },
+        ),
+        (
+            "center",
+            Refine {
+                center: true,
+                ..r()
+            },
+        ),
+        (
+            "whiten",
+            Refine {
+                whiten: true,
+                ..r()
+            },
+        ),
+        (
+            "center + rho_quantile 0.9",
+            Refine {
+                center: true,
+                rho_quantile: Some(0.9),
+                ..r()
+            },
+        ),
+        (
+            "center + temperature 0.05",
+            Refine {
+                center: true,
+                temperature: Some(0.05),
+                ..r()
+            },
+        ),
+    ]
+}
+
+/// Runs `urvc bench options`: time, the paper's default and each option, side by side, on
+/// synthetic corpora with known progress in each regime.
+pub fn bench_options(episodes: usize, frames: usize, dim: usize, seed: u64) -> Vec<OptionsRow> {
+    let mut rows = Vec::new();
+    for (regime, w, shared) in OPTION_REGIMES {
+        let cfg = SynthConfig {
+            episodes,
+            frames,
+            dim,
+            seed,
+            progress_weight: w,
+            shared,
+            ..SynthConfig::default()
+        };
+        let corpus: Vec<Episode> = generate(&cfg)
+            .into_iter()
+            .filter_map(|r| validate(r).ok())
+            .collect();
+        let refs: Vec<&Episode> = corpus.iter().collect();
+        let opts = RunOptions {
+            diagnostics: true,
+            threads: 2,
+            ..RunOptions::default()
+        };
+        let mut first = true;
+        for (name, refine) in option_variants() {
+            let params = Params {
+                refine,
+                ..Params::default()
+            };
+            let res = correct_task("bench", &refs, &params, opts, &mut |_| {});
+            let gt = res.stats.ground_truth.clone();
+            if first {
+                // Time itself, from the same run's ground truth.
+                if let Some(gt) = &gt {
+                    rows.push(OptionsRow {
+                        regime: regime.to_string(),
+                        variant: "time g = t/T".into(),
+                        spearman: gt.spearman_time,
+                        voc: gt.voc_time,
+                        mae: gt.mae_time,
+                        regression_precision: None,
+                        regression_recall: None,
+                        informative: None,
+                    });
+                }
+                first = false;
+            }
+            if let Some(gt) = gt {
+                rows.push(OptionsRow {
+                    regime: regime.to_string(),
+                    variant: name.to_string(),
+                    spearman: gt.spearman_corrected,
+                    voc: gt.voc_corrected,
+                    mae: gt.mae_corrected,
+                    regression_precision: gt.regression_precision,
+                    regression_recall: gt.regression_recall,
+                    informative: res.stats.diagnostics.as_ref().map(|d| d.informative),
+                });
+            }
+        }
+    }
+    rows
 }

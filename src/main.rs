@@ -85,6 +85,18 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Time, the paper's default and each option beyond it, side by side, on synthetic corpora
+    /// with known progress where embeddings are informative, weakly so, or not at all.
+    Options {
+        #[arg(long, default_value_t = 60)]
+        episodes: usize,
+        #[arg(long, default_value_t = 100)]
+        frames: usize,
+        #[arg(long, default_value_t = 128)]
+        dim: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// The exact engine's GFLOP/s against a plain faer GEMM, and against the O(N²) loop.
     Exact {
         #[arg(long, default_value_t = 150)]
@@ -503,6 +515,36 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Bench {
             which:
+                BenchCommand::Options {
+                    episodes,
+                    frames,
+                    dim,
+                    seed,
+                },
+        } => {
+            let rows = urvc::bench::bench_options(episodes, frames, dim, seed);
+            let f = |x: Option<f64>| x.map_or("–".to_string(), |v| format!("{v:.3}"));
+            println!("| regime | variant | Spearman(·, p) | VOC | MAE | neg-adv precision | neg-adv recall | verdict |");
+            println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
+            for r in &rows {
+                println!(
+                    "| {} | {} | {} | {} | {:.3} | {} | {} | {} |",
+                    r.regime,
+                    r.variant,
+                    f(r.spearman),
+                    f(r.voc),
+                    r.mae,
+                    f(r.regression_precision),
+                    f(r.regression_recall),
+                    r.informative.map_or("–".to_string(), |b| {
+                        if b { "informative" } else { "not informative" }.to_string()
+                    })
+                );
+            }
+            Ok(())
+        }
+        Command::Bench {
+            which:
                 BenchCommand::Exact {
                     episodes,
                     frames,
@@ -560,7 +602,6 @@ fn correct(
         diagnostics: coverage_any,
         corpus_version: 0,
         threads,
-        ..RunOptions::default()
     };
     let res = correct_corpus(episodes, params, opts, &mut |d, _| {
         if d % 64 == 0 {

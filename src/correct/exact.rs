@@ -126,6 +126,16 @@ pub fn band_range(g: &[f64], c: f64, tau: f64) -> (usize, usize) {
     (lo, hi)
 }
 
+/// Number of in-band frame pairs between two episodes (sorted time labels).
+pub fn band_pair_count(a: &[f64], b: &[f64], tau: f64) -> u64 {
+    a.iter()
+        .map(|&g| {
+            let (lo, hi) = band_range(b, g, tau);
+            (hi - lo) as u64
+        })
+        .sum()
+}
+
 /// How [`match_pair`] matches.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MatchParams {
