@@ -25,7 +25,7 @@ use serde::Serialize;
 
 use crate::correct::advantage::{advantage, positive_labels};
 use crate::correct::exact::{match_pair, EpisodeView, MatchParams, PairMatches, PairScratch};
-use crate::correct::matches::{corrected, used_matches, MatchState, Slot};
+use crate::correct::matches::Slot;
 use crate::correct::metrics::{self, TaskStats};
 use crate::model::{check_task_dim, Episode, InputError, InputErrorKind, Labels, Params};
 use crate::store::{content_hash, Opened, Store, StoreError, StoredEpisode};
@@ -648,10 +648,38 @@ struct Member {
     info: Arc<EpisodeInfo>,
 }
 
+/// A kept representative of a frame, as the labels read it.
+#[derive(Debug, Clone, Copy)]
+struct Kept {
+    sim: f64,
+    /// Time label of the representative frame.
+    g: f64,
+    /// The episode it lies in.
+    slot: Slot,
+}
+
+/// Inserts `e` into a list sorted by similarity descending, then ingest order: `e`'s episode
+/// is the newest in the list (episodes are added in ingest order), so it goes after every
+/// entry at least as similar — the order `matches::used_matches` sorts into.
+fn insert_kept(list: &mut Vec<Kept>, e: Kept) {
+    let at = list.partition_point(|x| x.sim.total_cmp(&e.sim) != std::cmp::Ordering::Less);
+    list.insert(at, e);
+}
+
 /// One task's state in the writer.
+///
+/// Why not `correct::matches::MatchState`: it keeps each frame's representatives in arrival
+/// order and sorts them on every read, which is right for one batch read, but the service
+/// re-reads almost every frame on every ingest (each gains a representative in the new
+/// episode), and at 10^5 frames those sorts were 80% of the POST→labels latency. The same
+/// kept representatives are held here already in the order the labels use, so a frame's
+/// corrected label is a prefix mean; the batch engine keeps `MatchState`, and the service
+/// tests hold the two to the same labels.
 #[derive(Default)]
 struct TaskState {
-    matches: MatchState,
+    /// `kept[slot][k]`: the kept representatives of frame `k`, sorted by similarity
+    /// descending, ties by ingest order.
+    kept: Vec<Vec<Vec<Kept>>>,
     /// Indexed by slot; `None` once deleted (slots are never reused).
     members: Vec<Option<Member>>,
     /// Slots in ingest order.
@@ -867,27 +895,23 @@ impl Writer {
         self.version = version;
         self.by_id.remove(id);
         let ts = self.tasks.entry(task.clone()).or_default();
-        // Every frame the deleted episode served loses that match: find them before removal.
-        let others: Vec<(Slot, usize)> = ts
-            .members
-            .iter()
-            .enumerate()
-            .filter_map(|(s, m)| m.as_ref().map(|m| (s as Slot, m.g.len())))
-            .filter(|&(s, _)| s != slot)
-            .collect();
-        for (other, n) in others {
-            for k in 0..n {
-                if ts
-                    .matches
-                    .matches(other, k)
-                    .iter()
-                    .any(|x| x.episode == slot)
-                {
-                    ts.dirty.entry(other).or_default().push(k as u32);
+        // Every frame the deleted episode served loses that representative (the others keep
+        // their order), and is relabelled.
+        for (other, frames) in ts.kept.iter_mut().enumerate() {
+            if other as Slot == slot {
+                continue;
+            }
+            for (k, list) in frames.iter_mut().enumerate() {
+                let before = list.len();
+                list.retain(|e| e.slot != slot);
+                if list.len() != before {
+                    ts.dirty.entry(other as Slot).or_default().push(k as u32);
                 }
             }
         }
-        ts.matches.remove_episode(slot);
+        if let Some(frames) = ts.kept.get_mut(slot as usize) {
+            *frames = Vec::new();
+        }
         if let Some(m) = ts.members[slot as usize].take() {
             ts.order.remove(&m.seq);
             self.infos.remove(&m.seq);
@@ -922,7 +946,6 @@ impl Writer {
         let ts = self.tasks.entry(episode.task.clone()).or_default();
         let slot = ts.members.len() as Slot;
         let n = episode.len();
-        ts.matches.insert_episode(slot, n);
         let g = episode.time_labels();
         let earlier: Vec<Slot> = ts.order.values().copied().collect();
         let pairs = {
@@ -942,19 +965,45 @@ impl Writer {
                 .collect();
             match_against(&views, b, &self.mp, self.opts.threads, &mut self.scratch)
         };
+        // The new episode's own frames get one representative per earlier episode, taken in
+        // ingest order so that equal similarities keep that order.
+        let mut own: Vec<Vec<Kept>> = vec![Vec::new(); n];
         for (&a, pair) in earlier.iter().zip(&pairs) {
-            ts.matches.add_pair(a, slot, pair);
-            let mut changed = pair
-                .a_in_b
-                .iter()
-                .enumerate()
-                .filter(|(_, r)| r.is_some())
-                .map(|(k, _)| k as u32)
-                .peekable();
-            if changed.peek().is_some() {
+            let Some(ma) = ts.members[a as usize].as_ref() else {
+                continue;
+            };
+            for (list, rep) in own.iter_mut().zip(&pair.b_in_a) {
+                if let Some(r) = rep {
+                    insert_kept(
+                        list,
+                        Kept {
+                            sim: r.sim,
+                            g: ma.g[r.k as usize],
+                            slot: a,
+                        },
+                    );
+                }
+            }
+            let frames = &mut ts.kept[a as usize];
+            let mut changed = Vec::new();
+            for (k, rep) in pair.a_in_b.iter().enumerate() {
+                if let Some(r) = rep {
+                    insert_kept(
+                        &mut frames[k],
+                        Kept {
+                            sim: r.sim,
+                            g: g[r.k as usize],
+                            slot,
+                        },
+                    );
+                    changed.push(k as u32);
+                }
+            }
+            if !changed.is_empty() {
                 ts.dirty.entry(a).or_default().extend(changed);
             }
         }
+        ts.kept.push(own);
         ts.dirty.insert(slot, (0..n as u32).collect());
         ts.order.insert(seq, slot);
         self.by_id
@@ -1091,33 +1140,31 @@ fn relabel(
         })
         .collect();
     {
-        // Flat per-slot arrays: the match sort's tie order and the time labels are read
-        // millions of times, and chasing each member's struct for them costs cache misses.
-        let rank_of: Vec<u64> = ts
-            .members
-            .iter()
-            .map(|m| m.as_ref().map_or(u64::MAX, |m| m.seq))
-            .collect();
-        let g_of_slot: Vec<&[f64]> = ts
-            .members
-            .iter()
-            .map(|m| m.as_ref().map_or(&[][..], |m| m.g.as_slice()))
-            .collect();
-        let matches = &ts.matches;
+        let kept = &ts.kept;
+        let members = &ts.members;
         let compute = |(slot, frames): &(Slot, Vec<u32>)| -> Vec<FrameUpdate> {
-            let rank = |s: Slot| rank_of[s as usize];
-            let g_of = |s: Slot, k: u32| g_of_slot[s as usize][k as usize];
-            let own = g_of_slot[*slot as usize];
+            let own = members[*slot as usize]
+                .as_ref()
+                .map_or(&[][..], |m| m.g.as_slice());
             frames
                 .iter()
                 .map(|&k| {
-                    let all = matches.matches(*slot, k as usize);
-                    let used = used_matches(all, params.rho, params.top_m, rank);
+                    let list = &kept[*slot as usize][k as usize];
+                    // `used_matches`: those reaching ρ (a prefix, the list being sorted),
+                    // at most m of them; `corrected`: their mean time label, summed in
+                    // that order, or the frame's own time label when there is none.
+                    let reach = list.partition_point(|e| e.sim >= params.rho);
+                    let n = params.top_m.map_or(reach, |m| reach.min(m));
+                    let corrected = if n == 0 {
+                        own[k as usize]
+                    } else {
+                        list[..n].iter().map(|e| e.g).sum::<f64>() / n as f64
+                    };
                     FrameUpdate {
                         k,
-                        corrected: corrected(own[k as usize], &used, g_of),
-                        num_matches: used.len() as u32,
-                        best_kept: all.iter().map(|x| x.sim).fold(f64::NEG_INFINITY, f64::max),
+                        corrected,
+                        num_matches: n as u32,
+                        best_kept: list.first().map_or(f64::NEG_INFINITY, |e| e.sim),
                     }
                 })
                 .collect()

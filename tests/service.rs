@@ -17,15 +17,9 @@ use urvc::model::{EpisodeRecord, Labels};
 
 /// POSTs in a random order (singles and NDJSON batches), deletes a few, POSTs some back,
 /// re-POSTs an identical one, and checks the served labels against batch.
-fn incremental_case(seed: u64, top_m: Option<usize>) {
+fn incremental_case(seed: u64, args: &[&str], all: Vec<EpisodeRecord>) {
     let tmp = tempdir();
-    let top = top_m.map(|m| m.to_string());
-    let mut args: Vec<&str> = Vec::new();
-    if let Some(t) = &top {
-        args.extend(["--top-m", t.as_str()]);
-    }
-    let server = Server::start(tmp.path(), &[], &args);
-    let all = small_corpus(seed);
+    let server = Server::start(tmp.path(), &[], args);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut shuffled: Vec<&EpisodeRecord> = all.iter().collect();
     shuffled.shuffle(&mut rng);
@@ -59,7 +53,7 @@ fn incremental_case(seed: u64, top_m: Option<usize>) {
         assert_eq!(s, 200, "{v}");
         order.retain(|x| x != id);
     }
-    assert_server_matches_batch(&server, tmp.path(), &all, &order, top_m);
+    assert_server_matches_batch(&server, tmp.path(), &all, &order, &args);
     let back: Vec<&EpisodeRecord> = deleted[..2]
         .iter()
         .map(|id| all.iter().find(|r| &r.episode_id == id).expect("record"))
@@ -78,17 +72,49 @@ fn incremental_case(seed: u64, top_m: Option<usize>) {
     assert_eq!(v["episodes"][0]["status"], "unchanged", "{v}");
     assert!(v["corpus_version"].as_u64().expect("v") <= before);
     assert_eq!(server.version(), before);
-    assert_server_matches_batch(&server, tmp.path(), &all, &order, top_m);
+    assert_server_matches_batch(&server, tmp.path(), &all, &order, &args);
 }
 
 #[test]
 fn incremental_posts_and_deletes_equal_batch_uncapped() {
-    incremental_case(1, None);
+    incremental_case(1, &[], small_corpus(1));
 }
 
 #[test]
 fn incremental_posts_and_deletes_equal_batch_with_top_m() {
-    incremental_case(2, Some(3));
+    incremental_case(2, &["--top-m", "3"], small_corpus(2));
+}
+
+/// Components of ±0.25 in 16-d: dot products are exact multiples of 1/16, so similarity
+/// ties are everywhere and the cap's tie order (earlier-ingested first) decides the labels.
+fn tied_corpus(seed: u64, episodes: usize) -> Vec<EpisodeRecord> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..episodes)
+        .map(|e| {
+            let n = rng.random_range(3..=12);
+            let rows: Vec<Vec<f32>> = (0..n)
+                .map(|_| {
+                    (0..16)
+                        .map(|_| if rng.random_bool(0.5) { 0.25 } else { -0.25 })
+                        .collect()
+                })
+                .collect();
+            EpisodeRecord {
+                episode_id: format!("tie-{e}"),
+                embeddings: Some(rows),
+                ..EpisodeRecord::default()
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn incremental_equals_batch_under_similarity_ties_with_a_cap() {
+    incremental_case(
+        3,
+        &["--top-m", "2", "--rho", "0.25", "--tau", "0.5"],
+        tied_corpus(3, 14),
+    );
 }
 
 #[test]
@@ -125,7 +151,7 @@ fn killed_server_keeps_every_acknowledged_episode() {
             assert!(all.iter().any(|r| &r.episode_id == id), "unknown {id}");
         }
         // None is half-present: each has whole labels, equal to batch in the stored order.
-        assert_server_matches_batch(&server, tmp.path(), &all, &present, None);
+        assert_server_matches_batch(&server, tmp.path(), &all, &present, &[]);
         let todo: Vec<EpisodeRecord> = all
             .iter()
             .filter(|r| !present.contains(&r.episode_id))
@@ -241,14 +267,14 @@ fn clean_restart_serves_labels_at_once() {
     let mut order: Vec<String> = all.iter().map(|r| r.episode_id.clone()).collect();
     order.extend(extra.iter().map(|r| r.episode_id.clone()));
     order.retain(|id| id != &all[2].episode_id);
-    assert_server_matches_batch(&server, tmp.path(), &everything, &order, None);
+    assert_server_matches_batch(&server, tmp.path(), &everything, &order, &[]);
     // After a kill -9 the saved labels are stale (older version): recomputed before serving.
     server.kill9();
     let server = Server::start(tmp.path(), &[("RUST_LOG", "info")], &[]);
     assert!(server
         .log()
         .contains("derived state recomputed from the store"));
-    assert_server_matches_batch(&server, tmp.path(), &everything, &order, None);
+    assert_server_matches_batch(&server, tmp.path(), &everything, &order, &[]);
 }
 
 /// Asserts an error answer: status, code, a message naming `culprit`.
@@ -654,7 +680,7 @@ fn readers_during_ingest_never_see_a_torn_version() {
     // And the labels of each version seen equal batch on that version's corpus.
     for (v, l) in by_version {
         let prefix: Vec<&EpisodeRecord> = all[..v as usize].iter().collect();
-        let batch = batch_labels(tmp.path(), &prefix, None);
+        let batch = batch_labels(tmp.path(), &prefix, &[]);
         assert_labels_match(&l, &batch[&l.episode_id]);
     }
 }

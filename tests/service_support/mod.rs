@@ -249,11 +249,12 @@ pub fn small_corpus(seed: u64) -> Vec<EpisodeRecord> {
     a
 }
 
-/// Batch labels (`urvc correct`) of `records` in this ingest order, by episode id.
+/// Batch labels (`urvc correct` with `engine_args`, the same flags the server was given) of
+/// `records` in this ingest order, by episode id.
 pub fn batch_labels(
     tmp: &Path,
     records: &[&EpisodeRecord],
-    top_m: Option<usize>,
+    engine_args: &[&str],
 ) -> HashMap<String, Labels> {
     if records.is_empty() {
         return HashMap::new();
@@ -268,9 +269,7 @@ pub fn batch_labels(
         .arg(&input)
         .arg("--output")
         .arg(&output);
-    if let Some(m) = top_m {
-        cmd.args(["--top-m", &m.to_string()]);
-    }
+    cmd.args(engine_args);
     let out = cmd.output().expect("run urvc correct");
     assert!(
         out.status.success(),
@@ -314,12 +313,12 @@ pub fn assert_server_matches_batch(
     tmp: &Path,
     all: &[EpisodeRecord],
     order: &[String],
-    top_m: Option<usize>,
+    engine_args: &[&str],
 ) {
     let by_id: HashMap<&str, &EpisodeRecord> =
         all.iter().map(|r| (r.episode_id.as_str(), r)).collect();
     let records: Vec<&EpisodeRecord> = order.iter().map(|id| by_id[id.as_str()]).collect();
-    let batch = batch_labels(tmp, &records, top_m);
+    let batch = batch_labels(tmp, &records, engine_args);
     assert_eq!(server.list(), order, "the server's ingest order");
     for id in order {
         let served = server.labels(id);
