@@ -53,7 +53,7 @@ fn incremental_case(seed: u64, args: &[&str], all: Vec<EpisodeRecord>) {
         assert_eq!(s, 200, "{v}");
         order.retain(|x| x != id);
     }
-    assert_server_matches_batch(&server, tmp.path(), &all, &order, &args);
+    assert_server_matches_batch(&server, tmp.path(), &all, &order, args);
     let back: Vec<&EpisodeRecord> = deleted[..2]
         .iter()
         .map(|id| all.iter().find(|r| &r.episode_id == id).expect("record"))
@@ -72,7 +72,7 @@ fn incremental_case(seed: u64, args: &[&str], all: Vec<EpisodeRecord>) {
     assert_eq!(v["episodes"][0]["status"], "unchanged", "{v}");
     assert!(v["corpus_version"].as_u64().expect("v") <= before);
     assert_eq!(server.version(), before);
-    assert_server_matches_batch(&server, tmp.path(), &all, &order, &args);
+    assert_server_matches_batch(&server, tmp.path(), &all, &order, args);
 }
 
 #[test]
