@@ -25,6 +25,8 @@
 //!   the batch engine) and publishes immutable versions that readers never wait for.
 //! - [`api`]: the axum HTTP service of SPEC §5 (`urvc serve`), thin over [`corpus`].
 //! - [`bench_serve`]: `urvc bench serve`, a bounded loopback load generator.
+//! - [`ingest`]: images in — MCAP recordings read into episodes, camera frames embedded by an
+//!   ONNX image encoder (SigLIP-2) through ONNX Runtime loaded at run time.
 //!
 //! The binary (`src/main.rs`) is the command line; it is the only place that prints, reads
 //! files or turns errors into exit codes.
@@ -35,6 +37,7 @@ pub mod bench_serve;
 pub mod config;
 pub mod corpus;
 pub mod correct;
+pub mod ingest;
 pub mod model;
 pub mod store;
 pub mod synth;
