@@ -157,6 +157,27 @@ enum BenchCommand {
     /// The service over loopback: POST→labels-updated latency at growing corpus sizes, and
     /// GET labels throughput and p99 at many connections.
     Serve(urvc::bench_serve::BenchServeArgs),
+    /// Images/s through the ONNX encoder against Python onnxruntime on the same model and
+    /// images (ratio), and the share of decode + resize.
+    Embed {
+        /// The model; default a ViT-shaped one with random weights (bench/embed/).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        #[arg(long, env = "ORT_DYLIB_PATH")]
+        ort_lib: Option<PathBuf>,
+        #[arg(long, default_value_t = 64)]
+        images: usize,
+        #[arg(long, default_value_t = 640)]
+        width: u32,
+        #[arg(long, default_value_t = 480)]
+        height: u32,
+        #[arg(long, default_value_t = 16)]
+        batch_size: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+    },
 }
 
 /// `urvc serve`: flags override the config file, which overrides the defaults (an unset
@@ -638,6 +659,41 @@ fn run(cli: Cli) -> Result<()> {
                 w.write_all(b"\n")?;
                 Ok(())
             })
+        }
+        Command::Bench {
+            which:
+                BenchCommand::Embed {
+                    model,
+                    ort_lib,
+                    images,
+                    width,
+                    height,
+                    batch_size,
+                    threads,
+                    repeats,
+                },
+        } => {
+            let cfg = urvc::ingest::bench::EmbedBenchConfig {
+                model,
+                ort_lib,
+                images,
+                width,
+                height,
+                batch_size,
+                threads,
+                repeats,
+                scripts: Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/embed"),
+            };
+            eprintln!("bench embed: {images} JPEG frames {width}×{height}, batch {batch_size}, {threads} threads …");
+            let r = urvc::ingest::bench::bench_embed(&cfg).map_err(BadInput)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
+            eprintln!(
+                "model only: urvc {:.1} images/s vs Python onnxruntime {:.1}: ratio {:.2}; end to end {:.1} vs {:.1} images/s (ratio {:.2}), decode + resize {:.0}% of urvc's time",
+                r.urvc_model_images_per_s, r.python_model_images_per_s, r.model_ratio,
+                r.urvc_end_to_end_images_per_s, r.python_end_to_end_images_per_s, r.end_to_end_ratio,
+                100.0 * r.decode_resize_share
+            );
+            Ok(())
         }
         Command::Bench {
             which: BenchCommand::Serve(args),

@@ -277,12 +277,7 @@ fn a_file_that_is_not_a_model_is_refused_by_name() {
 
 /// The encoder's embeddings of the fixture pictures `frames`, after `look` (what a lossy or
 /// grey encoding does to a picture).
-fn picture_embeddings(
-    enc: &Encoder,
-    dir: &Path,
-    frames: &[u64],
-    look: Look,
-) -> Vec<Vec<f64>> {
+fn picture_embeddings(enc: &Encoder, dir: &Path, frames: &[u64], look: Look) -> Vec<Vec<f64>> {
     let images: Vec<_> = frames
         .iter()
         .map(|i| look(decode_png(&dir.join(format!("frame_{i}.png")))))
