@@ -965,8 +965,8 @@ impl Writer {
                 .collect();
             match_against(&views, b, &self.mp, self.opts.threads, &mut self.scratch)
         };
-        // The new episode's own frames get one representative per earlier episode, taken in
-        // ingest order so that equal similarities keep that order.
+        // The new episode's own frames: one representative per earlier episode, gathered in
+        // ingest order, then stably sorted by similarity so that ties keep that order.
         let mut own: Vec<Vec<Kept>> = vec![Vec::new(); n];
         for (&a, pair) in earlier.iter().zip(&pairs) {
             let Some(ma) = ts.members[a as usize].as_ref() else {
@@ -974,33 +974,75 @@ impl Writer {
             };
             for (list, rep) in own.iter_mut().zip(&pair.b_in_a) {
                 if let Some(r) = rep {
-                    insert_kept(
-                        list,
-                        Kept {
-                            sim: r.sim,
-                            g: ma.g[r.k as usize],
-                            slot: a,
-                        },
-                    );
+                    list.push(Kept {
+                        sim: r.sim,
+                        g: ma.g[r.k as usize],
+                        slot: a,
+                    });
                 }
             }
-            let frames = &mut ts.kept[a as usize];
-            let mut changed = Vec::new();
-            for (k, rep) in pair.a_in_b.iter().enumerate() {
-                if let Some(r) = rep {
-                    insert_kept(
-                        &mut frames[k],
-                        Kept {
-                            sim: r.sim,
-                            g: g[r.k as usize],
-                            slot,
-                        },
-                    );
-                    changed.push(k as u32);
+        }
+        for list in &mut own {
+            list.sort_by(|x, y| y.sim.total_cmp(&x.sim));
+        }
+        // Each earlier frame with a representative in the new episode gains it at its place.
+        // Episodes' lists are disjoint, so they are updated on several threads.
+        let mut pair_of: Vec<Option<&PairMatches>> = vec![None; ts.kept.len()];
+        for (&a, p) in earlier.iter().zip(&pairs) {
+            pair_of[a as usize] = Some(p);
+        }
+        let mut work: Vec<(Slot, &mut Vec<Vec<Kept>>, &PairMatches)> = ts
+            .kept
+            .iter_mut()
+            .enumerate()
+            .filter_map(|(s, f)| pair_of[s].map(|p| (s as Slot, f, p)))
+            .collect();
+        let g_new = &g;
+        let apply = |part: &mut [(Slot, &mut Vec<Vec<Kept>>, &PairMatches)]| {
+            part.iter_mut()
+                .map(|(a, frames, pair)| {
+                    let mut changed = Vec::new();
+                    for (k, rep) in pair.a_in_b.iter().enumerate() {
+                        if let Some(r) = rep {
+                            insert_kept(
+                                &mut frames[k],
+                                Kept {
+                                    sim: r.sim,
+                                    g: g_new[r.k as usize],
+                                    slot,
+                                },
+                            );
+                            changed.push(k as u32);
+                        }
+                    }
+                    (*a, changed)
+                })
+                .collect::<Vec<_>>()
+        };
+        let threads = self.opts.threads.clamp(1, work.len().max(1));
+        let changed: Vec<(Slot, Vec<u32>)> = if threads == 1 {
+            apply(&mut work)
+        } else {
+            let per = work.len().div_ceil(threads);
+            std::thread::scope(|sc| {
+                let handles: Vec<_> = work
+                    .chunks_mut(per)
+                    .map(|part| sc.spawn(|| apply(part)))
+                    .collect();
+                let mut out = Vec::new();
+                for h in handles {
+                    match h.join() {
+                        Ok(p) => out.extend(p),
+                        Err(e) => std::panic::resume_unwind(e),
+                    }
                 }
-            }
-            if !changed.is_empty() {
-                ts.dirty.entry(a).or_default().extend(changed);
+                out
+            })
+        };
+        drop(work);
+        for (a, frames) in changed {
+            if !frames.is_empty() {
+                ts.dirty.entry(a).or_default().extend(frames);
             }
         }
         ts.kept.push(own);
