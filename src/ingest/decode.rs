@@ -439,6 +439,26 @@ mod tests {
     }
 
     #[test]
+    fn unknown_raw_encoding_and_short_step_are_named() {
+        let data = vec![0u8; 8];
+        let mut raw = RawImage {
+            height: 2,
+            width: 2,
+            encoding: "yuv422".into(),
+            step: 4,
+            data: &data,
+        };
+        assert_eq!(raw.to_rgb(), Err(RawImageError::Encoding("yuv422".into())));
+        raw.encoding = "rgb8".into(); // 2 pixels × 3 bytes do not fit a step of 4
+        assert!(matches!(raw.to_rgb(), Err(RawImageError::Step { .. })));
+        raw.encoding = "bgr8".into();
+        raw.step = 6;
+        let data = [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12];
+        raw.data = &data;
+        assert_eq!(raw.to_rgb().unwrap().get_pixel(1, 1).0, [12, 11, 10]);
+    }
+
+    #[test]
     fn protobuf_fields_are_found_past_unknown_ones() {
         // field 1 (message, empty), field 4 "c", field 3 "png", field 2 [1,2,3], field 9 varint.
         let msg = [

@@ -712,6 +712,12 @@ mod tests {
     }
 
     #[test]
+    fn encoder_can_be_shared_across_request_threads() {
+        fn shared<T: Send + Sync>() {}
+        shared::<Encoder>();
+    }
+
+    #[test]
     fn config_defaults_are_siglip2() {
         let cfg: EncoderConfig = toml::from_str("model = \"m.onnx\"").unwrap();
         assert_eq!(cfg, EncoderConfig::new("m.onnx"));

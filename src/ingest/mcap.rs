@@ -457,6 +457,20 @@ mod tests {
     use super::*;
 
     #[test]
+    fn layouts_follow_schema_and_encoding() {
+        assert!(Layout::of("foxglove.CompressedImage", "protobuf", b"").is_image());
+        assert_eq!(
+            Layout::of("foxglove.CompressedImage", "cbor", b""),
+            Layout::Unsupported
+        );
+        assert!(Layout::of("my.Embedding", "json", br#"{"data": [0.5, 1]}"#).is_vector());
+        assert_eq!(
+            Layout::of("my.Pose", "json", br#"{"x": 1}"#),
+            Layout::Unsupported
+        );
+    }
+
+    #[test]
     fn subsampling_keeps_the_first_message_of_each_interval() {
         // 10 Hz for 1 s, out of order in the stream; 5 fps keeps every second one.
         let mut times: Vec<u64> = (0..10).map(|i| 1_000_000_000 + i * 100_000_000).collect();
