@@ -94,9 +94,9 @@ enum Command {
         #[arg(long)]
         encoder_config: Option<PathBuf>,
         /// The camera (or embedding) topic; default the first embedding topic, else the first
-        /// image topic.
-        #[arg(long)]
-        topic: Option<String>,
+        /// image topic. Repeat for several cameras (their embeddings are concatenated).
+        #[arg(long = "topic")]
+        topics: Vec<String>,
         /// Frames kept per second of log time (0 keeps every frame).
         #[arg(long, default_value_t = 5.0)]
         fps: f64,
@@ -572,7 +572,7 @@ fn run(cli: Cli) -> Result<()> {
             output,
             model,
             encoder_config,
-            topic,
+            topics,
             fps,
             episode_id,
             task,
@@ -621,7 +621,7 @@ fn run(cli: Cli) -> Result<()> {
                 None => None,
             };
             let opts = urvc::ingest::McapOptions {
-                topic,
+                topics,
                 fps,
                 episode_id,
                 task,

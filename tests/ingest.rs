@@ -322,7 +322,7 @@ fn each_image_encoding_decodes_to_the_expected_frames() {
     ];
     for (file, topic, look, tolerance) in cases {
         let mut o = opts("ep-1");
-        o.topic = topic.map(str::to_string);
+        o.topics = topic.map(|t| vec![t.to_string()]).unwrap_or_default();
         let r = episode_from_mcap(&dir.join(file), &o, Some(enc))
             .unwrap_or_else(|e| panic!("{file} {topic:?}: {e}"));
         assert_eq!(
@@ -344,9 +344,9 @@ fn first_image_topic_is_chosen_past_other_topics() {
     };
     // /joint_states comes first in the file; /camera is the image topic.
     let r = episode_from_mcap(&dir.join("foxglove_json.mcap"), &opts("x"), Some(enc)).unwrap();
-    assert_eq!(r.meta.as_ref().unwrap()["mcap"]["topic"], "/camera");
+    assert_eq!(r.meta.as_ref().unwrap()["mcap"]["topics"][0], "/camera");
     let r = episode_from_mcap(&dir.join("ros2_raw.mcap"), &opts("x"), Some(enc)).unwrap();
-    assert_eq!(r.meta.as_ref().unwrap()["mcap"]["topic"], "/cam_rgb");
+    assert_eq!(r.meta.as_ref().unwrap()["mcap"]["topics"][0], "/cam_rgb");
 }
 
 #[test]
@@ -403,6 +403,47 @@ fn embedding_topics_are_taken_as_they_are_without_the_encoder() {
     assert_eq!(r.frame_index.as_deref().map(<[u64]>::len), Some(10));
 }
 
+#[test]
+fn several_topics_concatenate_their_unit_embeddings_per_frame() {
+    let (Some(dir), Some(enc)) = (fixtures(), tiny_encoder()) else {
+        return;
+    };
+    let kept = [0, 2, 4, 6, 8];
+    let o = McapOptions {
+        topics: vec!["/cam_rgb".into(), "/cam_bgr".into()],
+        ..opts("multi")
+    };
+    let r = episode_from_mcap(&dir.join("ros2_raw.mcap"), &o, Some(enc)).unwrap();
+    assert_eq!(r.frame_index.as_deref(), Some(&kept[..]));
+    let want = picture_embeddings(enc, dir, &kept, as_is);
+    let rows = embeddings(&r);
+    let halves: Vec<Vec<f32>> = rows.iter().map(|x| x[..12].to_vec()).collect();
+    assert!(max_abs_diff(&halves, &want) < 1e-6);
+    let halves: Vec<Vec<f32>> = rows.iter().map(|x| x[12..].to_vec()).collect();
+    assert!(max_abs_diff(&halves, &want) < 1e-6);
+
+    // An embedding topic beside a camera: each part is unit length.
+    let o = McapOptions {
+        topics: vec!["/embedding".into(), "/cam_rgb".into()],
+        ..opts("mixed")
+    };
+    let r = episode_from_mcap(&dir.join("ros2_embeddings.mcap"), &o, Some(enc)).unwrap();
+    for (row, i) in embeddings(&r).iter().zip(kept) {
+        assert_eq!(row.len(), 6 + 12);
+        let e = fixture_embedding(i);
+        let norm = e.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt();
+        for (a, b) in row[..6].iter().zip(&e) {
+            assert!((f64::from(*a) - f64::from(*b) / norm).abs() < 1e-6);
+        }
+    }
+    let o = McapOptions {
+        topics: vec!["/cam_rgb".into(), "/cam_rgb".into()],
+        ..opts("twice")
+    };
+    let err = episode_from_mcap(&dir.join("ros2_raw.mcap"), &o, Some(enc)).unwrap_err();
+    assert_eq!(err.code(), "bad_option");
+}
+
 fn ingest_err(file: &str, o: &McapOptions, with_encoder: bool) -> Option<IngestError> {
     let dir = fixtures()?;
     let enc = if with_encoder {
@@ -435,13 +476,13 @@ fn file_without_image_topic_lists_the_topics_found() {
     assert_eq!(err.code(), "no_image_topic");
     assert!(err.to_string().contains("/joint_states"), "{err}");
     let o = McapOptions {
-        topic: Some("/nope".into()),
+        topics: vec!["/nope".into()],
         ..opts("x")
     };
     let err = ingest_err("no_image.mcap", &o, false).unwrap();
     assert!(err.to_string().contains("\"/nope\"") && err.to_string().contains("/joint_states"));
     let o = McapOptions {
-        topic: Some("/joint_states".into()),
+        topics: vec!["/joint_states".into()],
         ..opts("x")
     };
     assert_eq!(

@@ -29,9 +29,11 @@ pub const META_TASK: &str = "urvc.task";
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct McapOptions {
-    /// The camera (or embedding) topic. Default: the recording's first float-vector topic if
-    /// it carries embeddings, else its first image topic.
-    pub topic: Option<String>,
+    /// The camera (or embedding) topics. Default: the recording's first float-vector topic if
+    /// it carries embeddings, else its first image topic. With several, the first sets the
+    /// frames, each other adds its message nearest in log time, and a frame's embedding is the
+    /// concatenation of the per-topic unit vectors (so similarity is the mean per-camera cosine).
+    pub topics: Vec<String>,
     /// Frames kept per second of log time: the first message of each `1/fps` interval after
     /// the topic's first message. 0 keeps every message.
     pub fps: f64,
@@ -44,7 +46,7 @@ pub struct McapOptions {
 impl Default for McapOptions {
     fn default() -> Self {
         McapOptions {
-            topic: None,
+            topics: Vec::new(),
             fps: 5.0,
             episode_id: None,
             task: None,
@@ -154,12 +156,12 @@ pub fn episode_from_mcap_with_progress(
             reason: "the file is empty".into(),
         });
     }
-    // SAFETY: the map is only read, and only while `file` is open in this call. Mapping is
-    // unsound if another process truncates or rewrites the file meanwhile; the inputs here are
-    // a recording the user names on the command line or the service's own private temporary
-    // file, neither of which is modified while it is being read. A concurrent writer could at
-    // worst make reads see changed bytes (or SIGBUS on truncation), not break memory safety of
-    // the values we build, which are copied out and validated.
+    // SAFETY: `Mmap::map` is sound as long as no one modifies or truncates the file while it is
+    // mapped (the `&[u8]` we read through must not change under us). That holds for the
+    // inputs here: a recording the user names to `urvc embed`, which nothing writes while it is
+    // being read, and the service's private temporary file, fully written and closed before
+    // this call and deleted only after it. The map lives only inside this call, and everything
+    // built from it is copied out.
     let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io_err)?;
     episode_from_mcap_bytes(&map, &name, opts, encoder, progress)
 }
@@ -186,37 +188,47 @@ pub fn episode_from_mcap_bytes(
     let topics = scan_topics(buf).map_err(corrupt)?;
     let listing = || topics.iter().map(Topic::describe).collect::<Vec<_>>();
 
-    let topic = match &opts.topic {
-        Some(t) => {
-            topics
-                .iter()
-                .find(|x| &x.name == t)
-                .ok_or_else(|| IngestError::TopicNotFound {
-                    name: name.to_string(),
-                    topic: t.clone(),
-                    topics: listing(),
-                })?
-        }
-        None => topics
+    let find = |t: &String| {
+        topics
+            .iter()
+            .find(|x| &x.name == t)
+            .ok_or_else(|| IngestError::TopicNotFound {
+                name: name.to_string(),
+                topic: t.clone(),
+                topics: listing(),
+            })
+    };
+    let chosen: Vec<&Topic> = if opts.topics.is_empty() {
+        vec![topics
             .iter()
             .find(|x| x.layout.is_vector())
             .or_else(|| topics.iter().find(|x| x.layout.is_image()))
             .ok_or_else(|| IngestError::NoImageTopic {
                 name: name.to_string(),
                 topics: listing(),
-            })?,
+            })?]
+    } else {
+        opts.topics.iter().map(find).collect::<Result<_, _>>()?
     };
-    if topic.layout == Layout::Unsupported {
-        return Err(IngestError::UnsupportedTopic {
-            topic: topic.name.clone(),
-            schema: topic.schema.clone(),
-            encoding: topic.encoding.clone(),
-        });
-    }
-    if topic.layout.is_image() && encoder.is_none() {
-        return Err(IngestError::NoEncoder {
-            topic: topic.name.clone(),
-        });
+    for (k, topic) in chosen.iter().enumerate() {
+        if chosen[..k].iter().any(|t| t.channel_id == topic.channel_id) {
+            return Err(IngestError::BadOption(format!(
+                "topic {} is given twice",
+                topic.name
+            )));
+        }
+        if topic.layout == Layout::Unsupported {
+            return Err(IngestError::UnsupportedTopic {
+                topic: topic.name.clone(),
+                schema: topic.schema.clone(),
+                encoding: topic.encoding.clone(),
+            });
+        }
+        if topic.layout.is_image() && encoder.is_none() {
+            return Err(IngestError::NoEncoder {
+                topic: topic.name.clone(),
+            });
+        }
     }
 
     let episode_id = opts
@@ -229,57 +241,158 @@ pub fn episode_from_mcap_bytes(
         .clone()
         .or_else(|| metadata.get(META_TASK).cloned());
 
-    let kept = keep_frames(&topic.log_times, opts.fps);
-    let total = kept.iter().filter(|k| k.is_some()).count();
+    // The first topic sets the frames; every other topic contributes, to each frame, its
+    // message nearest in log time (the earlier on a tie).
+    let primary = chosen[0];
+    let kept = keep_frames(&primary.log_times, opts.fps);
+    let mut frames: Vec<(u64, usize)> = kept
+        .iter()
+        .enumerate()
+        .filter_map(|(ordinal, f)| f.map(|f| (f, ordinal)))
+        .collect();
+    frames.sort_unstable();
+    let by_time: Vec<Vec<(u64, usize)>> = chosen
+        .iter()
+        .map(|t| {
+            let mut v: Vec<(u64, usize)> = t.log_times.iter().copied().zip(0..).collect();
+            v.sort_unstable();
+            v
+        })
+        .collect();
+    let mut targets: HashMap<(u16, usize), Vec<Slot>> = HashMap::new();
+    for (slot, &(_, ordinal)) in frames.iter().enumerate() {
+        targets
+            .entry((primary.channel_id, ordinal))
+            .or_default()
+            .push(Slot {
+                frame: slot,
+                part: 0,
+            });
+        let t = primary.log_times[ordinal];
+        for (part, other) in chosen.iter().enumerate().skip(1) {
+            targets
+                .entry((other.channel_id, nearest(&by_time[part], t)))
+                .or_default()
+                .push(Slot { frame: slot, part });
+        }
+    }
+    let ranks: Vec<Vec<u64>> = chosen.iter().map(|t| ranks(&t.log_times)).collect();
+    let total = targets.len();
     progress(0, total);
 
-    let mut rows: Vec<(u64, Vec<f32>)> = Vec::with_capacity(total);
+    let mut parts: Vec<Vec<Option<Vec<f32>>>> = vec![vec![None; chosen.len()]; frames.len()];
     let mut batch = Batch::new(encoder);
-    let mut ordinal = 0usize;
+    let mut done = 0usize;
+    let mut ordinals: HashMap<u16, usize> = HashMap::new();
     let stream = mcap::read::RawMessageStream::new(buf).map_err(corrupt)?;
     for message in stream {
         let message = message.map_err(corrupt)?;
-        if message.header.channel_id != topic.channel_id {
+        let channel = message.header.channel_id;
+        let Some(part) = chosen.iter().position(|t| t.channel_id == channel) else {
             continue;
-        }
-        let frame = kept.get(ordinal).copied().flatten();
-        ordinal += 1;
-        let Some(frame) = frame else { continue };
+        };
+        let ordinal = ordinals.entry(channel).or_insert(0);
+        let key = (channel, *ordinal);
+        *ordinal += 1;
+        let Some(slots) = targets.remove(&key) else {
+            continue;
+        };
+        let topic = chosen[part];
+        let index = ranks[part][key.1];
         let data: &[u8] = &message.data;
         if topic.layout.is_vector() {
             let v =
                 decode_vector(topic.layout, data).map_err(|reason| IngestError::BadMessage {
                     topic: topic.name.clone(),
-                    index: frame,
+                    index,
                     reason,
                 })?;
-            rows.push((frame, v));
-            progress(rows.len(), total);
+            for s in slots {
+                parts[s.frame][s.part] = Some(v.clone());
+            }
+            done += 1;
+            progress(done, total);
         } else {
-            let img = decode_image(topic, frame, data)?;
-            if batch.push(frame, &img) {
-                batch.flush(&mut rows)?;
-                progress(rows.len(), total);
+            let img = decode_image(topic, index, data)?;
+            if batch.push(slots, &img) {
+                done += batch.flush(&mut parts)?;
+                progress(done, total);
             }
         }
     }
-    batch.flush(&mut rows)?;
-    progress(rows.len(), total);
-    rows.sort_by_key(|(frame, _)| *frame);
+    done += batch.flush(&mut parts)?;
+    progress(done, total);
 
+    let mut embeddings = Vec::with_capacity(frames.len());
+    for (slot, row) in parts.into_iter().enumerate() {
+        let mut joined = Vec::new();
+        for (part, v) in row.into_iter().enumerate() {
+            let Some(mut v) = v else {
+                // Only a stream that changed between the passes can leave a hole.
+                return Err(IngestError::Corrupt {
+                    name: name.to_string(),
+                    reason: format!(
+                        "message for frame {} of {} vanished",
+                        slot, chosen[part].name
+                    ),
+                });
+            };
+            if chosen.len() > 1 {
+                // Unit parts: the concatenation's cosine is the mean of the per-topic cosines.
+                let norm = v
+                    .iter()
+                    .map(|&x| f64::from(x) * f64::from(x))
+                    .sum::<f64>()
+                    .sqrt();
+                if norm.is_finite() && norm >= crate::model::MIN_NORM {
+                    v.iter_mut()
+                        .for_each(|x| *x = (f64::from(*x) / norm) as f32);
+                }
+            }
+            joined.extend(v);
+        }
+        embeddings.push(joined);
+    }
+    let names: Vec<&str> = chosen.iter().map(|t| t.name.as_str()).collect();
+    let schemas: Vec<&str> = chosen.iter().map(|t| t.schema.as_str()).collect();
     let record = EpisodeRecord {
         episode_id,
         task,
-        frame_index: Some(rows.iter().map(|(f, _)| *f).collect()),
-        embeddings: Some(rows.into_iter().map(|(_, v)| v).collect()),
-        num_frames: Some(topic.log_times.len() as u64),
+        frame_index: Some(frames.iter().map(|&(f, _)| f).collect()),
+        embeddings: Some(embeddings),
+        num_frames: Some(primary.log_times.len() as u64),
         meta: Some(serde_json::json!({
-            "mcap": {"topic": topic.name, "schema": topic.schema, "fps": opts.fps}
+            "mcap": {"topics": names, "schemas": schemas, "fps": opts.fps}
         })),
         ..EpisodeRecord::default()
     };
     validate(record.clone())?;
     Ok(record)
+}
+
+/// The ordinal of the message nearest in log time to `t` (the earlier on a tie), in `sorted`
+/// `(log time, ordinal)` pairs.
+fn nearest(sorted: &[(u64, usize)], t: u64) -> usize {
+    let i = sorted.partition_point(|&(x, _)| x < t);
+    match (i.checked_sub(1).map(|j| sorted[j]), sorted.get(i)) {
+        (Some((before, a)), Some(&(after, b))) => {
+            if t - before <= after - t {
+                a
+            } else {
+                b
+            }
+        }
+        (Some((_, a)), None) => a,
+        (None, Some(&(_, b))) => b,
+        (None, None) => 0,
+    }
+}
+
+/// Where one decoded message goes: frame (position among the kept frames) and part (topic).
+#[derive(Debug, Clone, Copy)]
+struct Slot {
+    frame: usize,
+    part: usize,
 }
 
 /// The `key → value` pairs of the recording's metadata records; a record named `urvc` wins
@@ -342,9 +455,20 @@ fn scan_topics(buf: &[u8]) -> Result<Vec<Topic>, mcap::McapError> {
     Ok(topics)
 }
 
-/// For each message (in stream order), its frame index if it is kept. Messages are ranked by
-/// log time (stream order breaks ties); the first of each `1/fps` interval after the first
-/// message is kept, or every message when `fps` is 0.
+/// Each message's (stream order) index among its topic's messages ranked by log time, stream
+/// order breaking ties: its `frame_index`.
+fn ranks(log_times: &[u64]) -> Vec<u64> {
+    let mut order: Vec<usize> = (0..log_times.len()).collect();
+    order.sort_by_key(|&i| (log_times[i], i));
+    let mut rank = vec![0; log_times.len()];
+    for (r, &i) in order.iter().enumerate() {
+        rank[i] = r as u64;
+    }
+    rank
+}
+
+/// For each message (in stream order), its frame index if it is kept: the first of each
+/// `1/fps` interval after the topic's first message, or every message when `fps` is 0.
 fn keep_frames(log_times: &[u64], fps: f64) -> Vec<Option<u64>> {
     let mut order: Vec<usize> = (0..log_times.len()).collect();
     order.sort_by_key(|&i| (log_times[i], i));
@@ -407,11 +531,11 @@ fn decode_image(topic: &Topic, frame: u64, data: &[u8]) -> Result<RgbImage, Inge
     }
 }
 
-/// Preprocessed images waiting for one encoder call.
+/// Preprocessed images waiting for one encoder call, each with the slots it fills.
 struct Batch<'e> {
     encoder: Option<&'e Encoder>,
     pixels: Vec<f32>,
-    frames: Vec<u64>,
+    slots: Vec<Vec<Slot>>,
 }
 
 impl<'e> Batch<'e> {
@@ -419,12 +543,12 @@ impl<'e> Batch<'e> {
         Batch {
             encoder,
             pixels: Vec::new(),
-            frames: Vec::new(),
+            slots: Vec::new(),
         }
     }
 
     /// Adds an image; true when the batch is full.
-    fn push(&mut self, frame: u64, img: &RgbImage) -> bool {
+    fn push(&mut self, slots: Vec<Slot>, img: &RgbImage) -> bool {
         let Some(enc) = self.encoder else {
             return false;
         };
@@ -432,29 +556,40 @@ impl<'e> Batch<'e> {
         let start = self.pixels.len();
         self.pixels.resize(start + per, 0.0);
         enc.preprocess_into(img, &mut self.pixels[start..]);
-        self.frames.push(frame);
-        self.frames.len() >= enc.batch_size()
+        self.slots.push(slots);
+        self.slots.len() >= enc.batch_size()
     }
 
-    fn flush(&mut self, rows: &mut Vec<(u64, Vec<f32>)>) -> Result<(), IngestError> {
-        let (Some(enc), false) = (self.encoder, self.frames.is_empty()) else {
-            return Ok(());
+    /// Embeds the waiting images into their slots; returns how many images it embedded.
+    fn flush(&mut self, parts: &mut [Vec<Option<Vec<f32>>>]) -> Result<usize, IngestError> {
+        let (Some(enc), false) = (self.encoder, self.slots.is_empty()) else {
+            return Ok(0);
         };
-        let flat = enc.embed_preprocessed(&self.pixels, self.frames.len())?;
-        let dim = flat.len() / self.frames.len();
-        rows.extend(
-            self.frames
-                .drain(..)
-                .zip(flat.chunks(dim).map(<[f32]>::to_vec)),
-        );
+        let n = self.slots.len();
+        let flat = enc.embed_preprocessed(&self.pixels, n)?;
+        let dim = flat.len() / n;
+        for (slots, row) in self.slots.drain(..).zip(flat.chunks(dim)) {
+            for s in slots {
+                parts[s.frame][s.part] = Some(row.to_vec());
+            }
+        }
         self.pixels.clear();
-        Ok(())
+        Ok(n)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn nearest_message_prefers_the_earlier_on_a_tie() {
+        let sorted = [(10, 3), (20, 0), (30, 1)];
+        assert_eq!(nearest(&sorted, 0), 3);
+        assert_eq!(nearest(&sorted, 15), 3);
+        assert_eq!(nearest(&sorted, 16), 0);
+        assert_eq!(nearest(&sorted, 99), 1);
+    }
 
     #[test]
     fn layouts_follow_schema_and_encoding() {
