@@ -590,3 +590,65 @@ fn embed_command_writes_an_episode_and_exits_2_on_bad_input() {
     assert_eq!(run.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&run.stderr).contains("/nonexistent/model.onnx"));
 }
+
+#[test]
+fn embedded_recordings_feed_urvc_correct() {
+    let Some(dir) = fixtures() else { return };
+    let bin = env!("CARGO_BIN_EXE_urvc");
+    let tmp = tempfile::tempdir().unwrap();
+    let mut corpus = String::new();
+    for (n, file) in [
+        "ros2_embeddings.mcap",
+        "json_embeddings.mcap",
+        "ros2_embeddings.mcap",
+    ]
+    .iter()
+    .enumerate()
+    {
+        let out = tmp.path().join(format!("ep{n}.jsonl"));
+        let run = Command::new(bin)
+            .args(["embed", "--input"])
+            .arg(dir.join(file))
+            .arg("--output")
+            .arg(&out)
+            .args(["--episode-id", &format!("ep-{n}"), "--task", "fold"])
+            .output()
+            .unwrap();
+        assert!(
+            run.status.success(),
+            "{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        corpus.push_str(&std::fs::read_to_string(&out).unwrap());
+    }
+    let input = tmp.path().join("corpus.jsonl");
+    std::fs::write(&input, corpus).unwrap();
+    let labels = tmp.path().join("labels.jsonl");
+    let run = Command::new(bin)
+        .args(["correct", "--input"])
+        .arg(&input)
+        .arg("--output")
+        .arg(&labels)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let text = std::fs::read_to_string(&labels).unwrap();
+    let rows: Vec<urvc::model::Labels> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 3);
+    for l in &rows {
+        // g = (idx + 1) / T over the whole recording, though only 5 of 10 frames are kept.
+        assert_eq!(l.frame_index, vec![0, 2, 4, 6, 8]);
+        assert_eq!(l.g, vec![0.1, 0.3, 0.5, 0.7, 0.9]);
+        // Identical episodes: every frame matches its own time in the others.
+        for (c, g) in l.corrected.iter().zip(&l.g) {
+            assert!((c - g).abs() < 1e-9);
+        }
+    }
+}
