@@ -90,7 +90,7 @@ enum Command {
         /// recording carries embeddings.
         #[arg(long)]
         model: Option<PathBuf>,
-        /// Encoder settings as TOML (the `[encoder]` keys of the README); flags override it.
+        /// Encoder settings as TOML (the README's encoder config keys); flags override it.
         #[arg(long)]
         encoder_config: Option<PathBuf>,
         /// The camera (or embedding) topic; default the first embedding topic, else the first
