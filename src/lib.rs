@@ -17,7 +17,6 @@
 //!   demo and benchmarks.
 //! - [`bench`]: the measurements behind `urvc bench …` (throughput as ratios against a
 //!   baseline run in the same process).
-//!
 //! - [`config`]: the service's configuration: defaults, `config/urvc.toml`, `URVC_…` env, flags.
 //! - [`store`]: durable state — SQLite for episodes, versions and stats history, append-only
 //!   vector segments read through mmap; fsync before acknowledgement, orphans trimmed at open.
