@@ -721,6 +721,14 @@ impl Writer {
         }
     }
 
+    /// Records a finished write's recompute latency (ingests and deletions alike).
+    fn observe_recompute(&self, t0: Instant) {
+        self.shared
+            .telemetry
+            .recompute
+            .observe(t0.elapsed().as_secs_f64());
+    }
+
     fn run(mut self, rx: mpsc::Receiver<Job>) {
         // Ends when every handle is gone: the HTTP server has stopped and drained, so the
         // write in progress and every queued one are finished first.
@@ -734,10 +742,7 @@ impl Writer {
                 } => {
                     let r = self.ingest(episodes);
                     if r.is_ok() {
-                        self.shared
-                            .telemetry
-                            .recompute
-                            .observe(t0.elapsed().as_secs_f64());
+                        self.observe_recompute(t0);
                     }
                     drop(pending);
                     let _ = reply.send(r);
@@ -745,10 +750,7 @@ impl Writer {
                 Job::Delete { id, reply, pending } => {
                     let r = self.delete(&id);
                     if r.is_ok() {
-                        self.shared
-                            .telemetry
-                            .recompute
-                            .observe(t0.elapsed().as_secs_f64());
+                        self.observe_recompute(t0);
                     }
                     drop(pending);
                     let _ = reply.send(r);
