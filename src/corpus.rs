@@ -66,6 +66,9 @@ pub struct EpisodeInfo {
 #[derive(Debug)]
 pub struct LabelsEntry {
     pub labels: Labels,
+    /// The stored episode these labels belong to (its embeddings, frame indices and meta),
+    /// shared, not copied: exports, diagnostics and the retrieval view read it.
+    pub episode: Arc<Episode>,
     /// Ingest order of the episode (part of the ETag).
     pub seq: u64,
     json: OnceLock<Vec<u8>>,
@@ -494,6 +497,7 @@ fn load_saved_labels(
                 Arc::new(LabelsEntry {
                     labels: l,
                     seq,
+                    episode: Arc::clone(&e.episode),
                     json: OnceLock::new(),
                 }),
             );
@@ -638,7 +642,7 @@ impl CorpusHandle {
 
 /// A stored episode inside the writer, with its derived labels.
 struct Member {
-    episode: Episode,
+    episode: Arc<Episode>,
     g: Vec<f64>,
     seq: u64,
     corrected: Vec<f64>,
@@ -802,7 +806,7 @@ impl Writer {
                 let m = self.tasks[task].members[*slot as usize]
                     .as_ref()
                     .ok_or_else(|| CorpusError::NotFound(e.id.clone()))?;
-                if m.episode == *e {
+                if *m.episode == *e {
                     outcome.push(IngestedEpisode {
                         episode_id: e.id.clone(),
                         status: "unchanged",
@@ -858,7 +862,7 @@ impl Writer {
                 seq,
                 version_added: version,
                 content_hash: hash,
-                episode,
+                episode: Arc::new(episode),
             });
         }
         for o in &mut outcome {
@@ -1306,6 +1310,7 @@ fn relabel(
                 Arc::new(LabelsEntry {
                     labels: l,
                     seq: m.seq,
+                    episode: Arc::clone(&m.episode),
                     json: OnceLock::new(),
                 }),
             )

@@ -49,7 +49,8 @@ pub struct StoredEpisode {
     /// The corpus version in which it was (last) added.
     pub version_added: u64,
     pub content_hash: u64,
-    pub episode: Episode,
+    /// Shared with the published snapshots (readers see the vectors without a copy).
+    pub episode: std::sync::Arc<Episode>,
 }
 
 /// What [`Store::open`] found.
@@ -407,7 +408,7 @@ fn row_to_episode(row: Row, map: &[u8]) -> Result<StoredEpisode, StoreError> {
         seq: row.seq,
         version_added: row.version_added,
         content_hash: hash,
-        episode,
+        episode: std::sync::Arc::new(episode),
     })
 }
 
@@ -494,7 +495,7 @@ mod tests {
         assert_eq!(std::fs::metadata(&seg).unwrap().len(), len);
         assert_eq!(opened.version, 3);
         assert_eq!(opened.episodes.len(), 1);
-        assert_eq!(opened.episodes[0].episode, b);
+        assert_eq!(*opened.episodes[0].episode, b);
         assert_eq!(opened.episodes[0].seq, 2);
         // A second process on the same directory is refused while this one holds it.
         assert!(matches!(Store::open(&dir), Err(StoreError::Locked(_))));
