@@ -76,8 +76,12 @@ impl Default for ServerConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EngineConfig {
-    /// `exact` (the only engine so far).
+    /// `exact`, `hnsw` or `auto` (exact until `auto_switch_frames`, then hnsw).
     pub kind: String,
+    /// With `auto`: a task switches to hnsw once the corpus holds this many frames.
+    pub auto_switch_frames: usize,
+    /// The hnsw engine's graphs (`[engine.index]`).
+    pub index: crate::index::IndexParams,
     pub tau: f64,
     pub rho: f64,
     /// Cap m; absent means uncapped.
@@ -94,6 +98,8 @@ impl Default for EngineConfig {
         let p = Params::default();
         EngineConfig {
             kind: "exact".into(),
+            auto_switch_frames: DEFAULT_AUTO_SWITCH_FRAMES,
+            index: crate::index::IndexParams::default(),
             tau: p.tau,
             rho: p.rho,
             top_m: p.top_m,
@@ -104,13 +110,22 @@ impl Default for EngineConfig {
     }
 }
 
+/// Frames at which `auto` switches from exact to hnsw: where the exact engine's POST→labels
+/// p95 passes ~0.4 s (`urvc bench serve`, bench/RESULTS.md: 396 ms at 10^5 frames).
+pub const DEFAULT_AUTO_SWITCH_FRAMES: usize = 100_000;
+
 impl EngineConfig {
-    /// The correction parameters these keys give.
+    /// The correction parameters these keys give. The hnsw engine (and `auto`, which ends
+    /// as hnsw) needs a cap: without one, m = [`crate::correct::DEFAULT_HNSW_TOP_M`].
     pub fn params(&self) -> Params {
+        let top_m = match (self.kind.as_str(), self.top_m) {
+            ("hnsw" | "auto", None) => Some(crate::correct::DEFAULT_HNSW_TOP_M),
+            (_, m) => m,
+        };
         Params {
             tau: self.tau,
             rho: self.rho,
-            top_m: self.top_m,
+            top_m,
             horizon: self.horizon,
             positive_frac: self.positive_frac,
             ..Params::default()
@@ -262,12 +277,16 @@ impl Config {
             .params()
             .validate()
             .map_err(ConfigError::Invalid)?;
-        if self.engine.kind != "exact" {
+        if !matches!(self.engine.kind.as_str(), "exact" | "hnsw" | "auto") {
             return Err(ConfigError::Invalid(format!(
-                "engine.kind is {:?}; this build has only \"exact\"",
+                "engine.kind is {:?}; expected \"exact\", \"hnsw\" or \"auto\"",
                 self.engine.kind
             )));
         }
+        self.engine
+            .index
+            .validate(self.engine.tau)
+            .map_err(|m| ConfigError::Invalid(format!("engine.{m}")))?;
         if self.server.max_body_bytes < 1024 {
             return Err(ConfigError::Invalid(format!(
                 "server.max_body_bytes is {}; at least 1024 is needed for any episode",

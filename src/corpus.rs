@@ -27,6 +27,7 @@ use crate::correct::advantage::{advantage, positive_labels};
 use crate::correct::exact::{match_pair, EpisodeView, MatchParams, PairMatches, PairScratch};
 use crate::correct::matches::Slot;
 use crate::correct::metrics::{self, TaskStats};
+use crate::index::{IndexParams, TaskIndex};
 use crate::model::{check_task_dim, Episode, InputError, InputErrorKind, Labels, Params};
 use crate::store::{content_hash, Opened, Store, StoreError, StoredEpisode};
 
@@ -308,12 +309,44 @@ pub struct CorpusHandle {
     shared: Arc<Shared>,
 }
 
+/// Which engine finds the episode pairs a new episode is matched against.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum EngineMode {
+    /// Every earlier episode of the task: incremental = batch, exactly.
+    Exact,
+    /// Exact until a task holds `switch_frames` frames, then the pairs its band graphs
+    /// nominate ([`crate::index`]). `hnsw` switches once there are enough frames to fit the
+    /// projection (`index.fit_frames`), `auto` at `engine.auto_switch_frames`.
+    Hnsw {
+        switch_frames: usize,
+        index: IndexParams,
+    },
+}
+
+impl EngineMode {
+    /// The mode a config's `engine.kind` names.
+    pub fn from_config(c: &crate::config::EngineConfig) -> Self {
+        match c.kind.as_str() {
+            "hnsw" => EngineMode::Hnsw {
+                switch_frames: c.index.fit_frames,
+                index: c.index,
+            },
+            "auto" => EngineMode::Hnsw {
+                switch_frames: c.auto_switch_frames,
+                index: c.index,
+            },
+            _ => EngineMode::Exact,
+        }
+    }
+}
+
 /// How the writer runs.
 #[derive(Debug, Clone, Copy)]
 pub struct CorpusOptions {
     pub params: Params,
     pub threads: usize,
     pub keep_versions: usize,
+    pub engine: EngineMode,
 }
 
 /// What start-up rebuilt.
@@ -692,7 +725,31 @@ struct TaskState {
     dirty: HashMap<Slot, Vec<u32>>,
     /// Episodes whose advantages must be recomputed.
     dirty_episodes: HashSet<Slot>,
+    /// Live frames of the task.
+    frames: usize,
+    /// The band graphs, once the task has switched to the hnsw engine (it never switches
+    /// back: the graphs are kept up to date through deletions).
+    index: Option<TaskIndex>,
 }
+
+impl TaskState {
+    fn view(&self, slot: Slot) -> Option<EpisodeView<'_>> {
+        view_of(&self.members, slot)
+    }
+}
+
+fn view_of(members: &[Option<Member>], slot: Slot) -> Option<EpisodeView<'_>> {
+    members.get(slot as usize)?.as_ref().map(|m| EpisodeView {
+        embeddings: &m.episode.embeddings,
+        g: &m.g,
+        dim: m.episode.dim,
+    })
+}
+
+/// With the hnsw engine a frame keeps its best `KEPT_PER_CAP · m` representatives, not all
+/// of them: at 10^4 episodes all of them would be most of the memory. The labels use the
+/// first `m`; the rest are there so that a deletion rarely leaves a frame short of `m`.
+const KEPT_PER_CAP: usize = 2;
 
 struct Writer {
     store: Store,
@@ -918,8 +975,20 @@ impl Writer {
         if let Some(frames) = ts.kept.get_mut(slot as usize) {
             *frames = Vec::new();
         }
+        if let Some(index) = ts.index.as_mut() {
+            // Tombstoned now; bands with enough dead points are rebuilt from the live ones.
+            let members = &ts.members;
+            index.remove_episode(slot, &|s| {
+                if s == slot {
+                    None
+                } else {
+                    view_of(members, s)
+                }
+            });
+        }
         if let Some(m) = ts.members[slot as usize].take() {
             ts.order.remove(&m.seq);
+            ts.frames -= m.g.len();
             self.infos.remove(&m.seq);
         }
         ts.dirty.remove(&slot);
@@ -949,11 +1018,24 @@ impl Writer {
             .entry(episode.task.clone())
             .or_insert_with(|| (episode.dim, episode.id.clone()));
         self.infos.insert(seq, Arc::clone(&info));
+        let episode_task = episode.task.clone();
         let ts = self.tasks.entry(episode.task.clone()).or_default();
         let slot = ts.members.len() as Slot;
         let n = episode.len();
         let g = episode.time_labels();
-        let earlier: Vec<Slot> = ts.order.values().copied().collect();
+        let earlier: Vec<Slot> = match &ts.index {
+            None => ts.order.values().copied().collect(),
+            Some(index) => index.candidates(EpisodeView {
+                embeddings: &episode.embeddings,
+                g: &g,
+                dim: episode.dim,
+            }),
+        };
+        let cap = ts
+            .index
+            .as_ref()
+            .and(self.opts.params.top_m)
+            .map(|m| KEPT_PER_CAP * m.max(1));
         let pairs = {
             let b = EpisodeView {
                 embeddings: &episode.embeddings,
@@ -990,6 +1072,9 @@ impl Writer {
         }
         for list in &mut own {
             list.sort_by(|x, y| y.sim.total_cmp(&x.sim));
+            if let Some(c) = cap {
+                list.truncate(c);
+            }
         }
         // Each earlier frame with a representative in the new episode gains it at its place.
         // Episodes' lists are disjoint, so they are updated on several threads.
@@ -1010,14 +1095,24 @@ impl Writer {
                     let mut changed = Vec::new();
                     for (k, rep) in pair.a_in_b.iter().enumerate() {
                         if let Some(r) = rep {
+                            let list = &mut frames[k];
+                            if cap.is_some_and(|c| {
+                                list.len() >= c && list.last().is_some_and(|l| l.sim >= r.sim)
+                            }) {
+                                // Below every kept one of a full list: changes nothing.
+                                continue;
+                            }
                             insert_kept(
-                                &mut frames[k],
+                                list,
                                 Kept {
                                     sim: r.sim,
                                     g: g_new[r.k as usize],
                                     slot,
                                 },
                             );
+                            if let Some(c) = cap {
+                                list.truncate(c);
+                            }
                             changed.push(k as u32);
                         }
                     }
@@ -1054,6 +1149,7 @@ impl Writer {
         ts.kept.push(own);
         ts.dirty.insert(slot, (0..n as u32).collect());
         ts.order.insert(seq, slot);
+        ts.frames += n;
         self.by_id
             .insert(episode.id.clone(), (episode.task.clone(), slot));
         ts.members.push(Some(Member {
@@ -1066,6 +1162,44 @@ impl Writer {
             seq,
             info,
         }));
+        if let Some(index) = ts.index.as_mut() {
+            if let Some(v) = view_of(&ts.members, slot) {
+                index.insert_episode(slot, v);
+            }
+        } else if let EngineMode::Hnsw {
+            switch_frames,
+            index,
+        } = self.opts.engine
+        {
+            if ts.frames >= switch_frames {
+                let t = Instant::now();
+                let live: Vec<(Slot, EpisodeView<'_>)> = ts
+                    .order
+                    .values()
+                    .filter_map(|&s| ts.view(s).map(|v| (s, v)))
+                    .collect();
+                let mut ip = index;
+                ip.episodes_per_query = ip
+                    .episodes_per_query
+                    .max(self.opts.params.top_m.unwrap_or(0));
+                let built = TaskIndex::build(ip, self.opts.params.tau, self.mp.keep, &live);
+                drop(live);
+                if let Some(m) = self.opts.params.top_m {
+                    let c = KEPT_PER_CAP * m.max(1);
+                    for list in ts.kept.iter_mut().flatten() {
+                        list.truncate(c);
+                    }
+                }
+                tracing::info!(
+                    task = %episode_task,
+                    frames = ts.frames,
+                    episodes = built.live_episodes(),
+                    secs = format!("{:.2}", t.elapsed().as_secs_f64()),
+                    "task switched from the exact engine to hnsw (band graphs built)"
+                );
+                ts.index = Some(built);
+            }
+        }
     }
 
     /// Relabels the touched tasks' dirty frames, and publishes the current version.
@@ -1300,7 +1434,8 @@ fn relabel(
             progress_true: m.episode.progress_true.as_deref(),
         })
         .collect();
-    let stats = metrics::task_stats(task, &views, params, version);
+    let mut stats = metrics::task_stats(task, &views, params, version);
+    stats.engine = Some(if ts.index.is_some() { "hnsw" } else { "exact" }.to_string());
     let labels = labels
         .into_iter()
         .zip(&members)

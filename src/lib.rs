@@ -13,6 +13,8 @@
 //! - [`correct`]: the UR-VC math, pure and synchronous: the exact engine (blocked faer GEMM
 //!   over pairs of episodes), the per-frame match state that grows and shrinks episode by
 //!   episode, advantages and positive labels, metrics, and the scaling study.
+//! - [`index`]: the `hnsw` engine's band-partitioned hnsw_rs graphs over a PCA projection:
+//!   they nominate the episode pairs that the exact pair engine then matches.
 //! - [`synth`]: seeded synthetic corpora with known ground-truth progress, for tests, the
 //!   demo and benchmarks.
 //! - [`bench`]: the measurements behind `urvc bench …` (throughput as ratios against a
@@ -23,6 +25,8 @@
 //! - [`corpus`]: the single writer that applies ingests and deletions incrementally (equal to
 //!   the batch engine) and publishes immutable versions that readers never wait for.
 //! - [`api`]: the axum HTTP service of SPEC §5 (`urvc serve`), thin over [`corpus`].
+//! - [`bench_index`]: `urvc bench agreement`, the hnsw engine against exact.
+//! - [`bench_scale`]: `urvc bench scale`, a corpus streamed through the write path.
 //! - [`bench_serve`]: `urvc bench serve`, a bounded loopback load generator.
 //! - [`ingest`]: images in — MCAP recordings read into episodes, camera frames embedded by an
 //!   ONNX image encoder (SigLIP-2) through ONNX Runtime loaded at run time.
@@ -32,10 +36,13 @@
 
 pub mod api;
 pub mod bench;
+pub mod bench_index;
+pub mod bench_scale;
 pub mod bench_serve;
 pub mod config;
 pub mod corpus;
 pub mod correct;
+pub mod index;
 pub mod ingest;
 pub mod model;
 pub mod store;

@@ -137,6 +137,59 @@ enum BenchCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// The hnsw engine against exact with the same cap m on one synthetic corpus: recall of
+    /// representatives, label error (mean, p99), positive labels that differ, and time, for a
+    /// grid of index settings.
+    Agreement {
+        #[arg(long, default_value_t = 1000)]
+        episodes: usize,
+        #[arg(long, default_value_t = 150)]
+        frames: usize,
+        #[arg(long, default_value_t = 768)]
+        dim: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// The cap m both engines use.
+        #[arg(long, default_value_t = urvc::correct::DEFAULT_HNSW_TOP_M)]
+        top_m: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Only the default index settings (and their f16 row), not the whole grid.
+        #[arg(long)]
+        quick: bool,
+    },
+    /// Streams a synthetic corpus through the service's write path (in process, one episode
+    /// per write): per-episode update time as the corpus grows, total time, peak memory.
+    Scale {
+        #[arg(long, default_value_t = 10_000)]
+        episodes: usize,
+        #[arg(long, default_value_t = 150)]
+        frames: usize,
+        #[arg(long, default_value_t = 768)]
+        dim: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// exact, hnsw or auto (as `engine.kind`).
+        #[arg(long, default_value = "hnsw")]
+        engine: String,
+        /// The cap m.
+        #[arg(long, default_value_t = urvc::correct::DEFAULT_HNSW_TOP_M)]
+        top_m: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Components of the graphs' projection.
+        #[arg(long, default_value_t = urvc::index::IndexParams::default().proj_dim)]
+        proj_dim: usize,
+        /// Candidate episodes per query frame.
+        #[arg(long, default_value_t = urvc::index::IndexParams::default().episodes_per_query)]
+        episodes_per_query: usize,
+        /// Every n-th frame of a new episode queries the graphs.
+        #[arg(long, default_value_t = urvc::index::IndexParams::default().query_stride)]
+        query_stride: usize,
+        /// A fresh data directory [default: a temporary one, removed after].
+        #[arg(long)]
+        data_dir: Option<PathBuf>,
+    },
     /// The exact engine's GFLOP/s against a plain faer GEMM, and against the O(N²) loop.
     Exact {
         #[arg(long, default_value_t = 150)]
@@ -237,6 +290,11 @@ struct InputArg {
 enum Engine {
     /// Every in-band pair by blocked matrix products: the reference.
     Exact,
+    /// Band-partitioned HNSW graphs nominate the episode pairs to match (needs a cap m;
+    /// default 24): for corpora of thousands of episodes.
+    Hnsw,
+    /// The service only: exact until the corpus reaches `engine.auto_switch_frames`, then hnsw.
+    Auto,
 }
 
 #[derive(Args)]
@@ -247,7 +305,8 @@ struct EngineArgs {
     /// Threshold ρ: a representative counts only if its cosine similarity is at least this.
     #[arg(long, default_value_t = 0.90)]
     rho: f64,
-    /// Cap m: use at most the m most similar matches per frame [default: uncapped].
+    /// Cap m: use at most the m most similar matches per frame [default: uncapped; 24 with
+    /// --engine hnsw].
     #[arg(long)]
     top_m: Option<usize>,
     /// Horizon fraction h: the advantage looks max(1, round(h·n)) frames ahead.
@@ -262,6 +321,13 @@ struct EngineArgs {
     /// Worker threads for the similarity products [default: the machine's cores].
     #[arg(long)]
     threads: Option<usize>,
+    /// hnsw: frames sampled to fit the graphs' projection; a task is matched exactly until it
+    /// holds this many frames (as `urvc serve` with `engine.kind = "hnsw"`).
+    #[arg(long, default_value_t = urvc::index::IndexParams::default().fit_frames, help_heading = "hnsw engine")]
+    index_fit_frames: usize,
+    /// hnsw: candidate episodes each query frame nominates (at least m).
+    #[arg(long, default_value_t = urvc::index::IndexParams::default().episodes_per_query, help_heading = "hnsw engine")]
+    index_episodes_per_query: usize,
     /// Beyond the paper: ρ becomes this quantile of the task's per-(frame, episode) best
     /// in-band similarities [default: off, ρ as given].
     #[arg(long, help_heading = "Options beyond the paper (off by default)")]
@@ -296,9 +362,38 @@ impl EngineArgs {
                 whiten: self.whiten,
             },
         };
+        let mut p = p;
+        match self.engine {
+            Engine::Exact => {}
+            Engine::Hnsw => {
+                p.top_m = Some(p.top_m.unwrap_or(urvc::correct::DEFAULT_HNSW_TOP_M));
+            }
+            Engine::Auto => {
+                return Err(BadInput(
+                    "--engine auto is for `urvc serve` (it switches as the corpus grows); use exact or hnsw here".into(),
+                )
+                .into())
+            }
+        }
         p.validate().map_err(BadInput)?;
-        let Engine::Exact = self.engine;
         Ok(p)
+    }
+
+    fn engine(&self) -> urvc::correct::Engine {
+        match self.engine {
+            Engine::Hnsw => {
+                let index = urvc::index::IndexParams {
+                    fit_frames: self.index_fit_frames,
+                    episodes_per_query: self.index_episodes_per_query,
+                    ..urvc::index::IndexParams::default()
+                };
+                urvc::correct::Engine::Hnsw {
+                    index,
+                    switch_frames: index.fit_frames,
+                }
+            }
+            Engine::Exact | Engine::Auto => urvc::correct::Engine::Exact,
+        }
     }
 
     fn threads(&self) -> usize {
@@ -400,7 +495,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Correct { io, output, engine } => {
             let params = engine.params()?;
             let episodes = load(&io.input)?;
-            let res = correct(&episodes, &params, false, engine.threads())?;
+            let res = correct(&episodes, &params, false, engine.threads(), engine.engine())?;
             write_lines(&output, |w| {
                 for l in res.labels_in_input_order(&episodes) {
                     serde_json::to_writer(&mut *w, l)?;
@@ -423,7 +518,7 @@ fn run(cli: Cli) -> Result<()> {
                     return Err(BadInput(format!("no episode of task {t:?} in the input")).into());
                 }
             }
-            let res = correct(&episodes, &params, true, engine.threads())?;
+            let res = correct(&episodes, &params, true, engine.threads(), engine.engine())?;
             for t in &res.tasks {
                 if let Some(d) = &t.stats.diagnostics {
                     eprintln!(
@@ -553,7 +648,14 @@ fn run(cli: Cli) -> Result<()> {
             let flags = urvc::config::Overrides {
                 listen: a.listen,
                 data_dir: a.data_dir,
-                engine: a.engine.map(|Engine::Exact| "exact".to_string()),
+                engine: a.engine.map(|e| {
+                    match e {
+                        Engine::Exact => "exact",
+                        Engine::Hnsw => "hnsw",
+                        Engine::Auto => "auto",
+                    }
+                    .to_string()
+                }),
                 tau: a.tau,
                 rho: a.rho,
                 top_m: a.top_m,
@@ -734,6 +836,137 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Bench {
             which:
+                BenchCommand::Agreement {
+                    episodes,
+                    frames,
+                    dim,
+                    seed,
+                    top_m,
+                    threads,
+                    quick,
+                },
+        } => {
+            let mut variants = urvc::bench_index::default_variants();
+            if quick {
+                variants.truncate(2);
+            }
+            let cfg = urvc::bench_index::AgreementConfig {
+                episodes,
+                frames,
+                dim,
+                seed,
+                params: Params {
+                    top_m: Some(top_m),
+                    ..Params::default()
+                },
+                threads,
+                variants,
+            };
+            let r = urvc::bench_index::bench_agreement(&cfg, &mut |what| {
+                eprintln!("bench agreement: {episodes} episodes × {frames} frames × {dim}-d, m = {top_m}: {what} …");
+            });
+            println!("{}", serde_json::to_string_pretty(&r)?);
+            eprintln!(
+                "exact: {:.1} s, {} episode pairs",
+                r.exact_seconds, r.exact_pairs
+            );
+            eprintln!("| variant | time vs exact | pairs matched | recall of representatives | MAE | p99 |Δĝ| | max |Δĝ| | positive labels differing |");
+            eprintln!("| --- | --- | --- | --- | --- | --- | --- | --- |");
+            for row in &r.rows {
+                eprintln!(
+                    "| {} | {:.3} | {:.3} | {:.4} | {:.5} | {:.4} | {:.4} | {:.4} |",
+                    row.variant,
+                    row.time_ratio,
+                    row.pairs_share,
+                    row.recall,
+                    row.mae,
+                    row.p99_abs_error,
+                    row.max_abs_error,
+                    row.positive_differs
+                );
+            }
+            Ok(())
+        }
+        Command::Bench {
+            which:
+                BenchCommand::Scale {
+                    episodes,
+                    frames,
+                    dim,
+                    seed,
+                    engine,
+                    top_m,
+                    threads,
+                    proj_dim,
+                    episodes_per_query,
+                    query_stride,
+                    data_dir,
+                },
+        } => {
+            let mut ec = urvc::config::EngineConfig {
+                kind: engine,
+                top_m: Some(top_m),
+                ..urvc::config::EngineConfig::default()
+            };
+            ec.index.proj_dim = proj_dim;
+            ec.index.episodes_per_query = episodes_per_query;
+            ec.index.query_stride = query_stride;
+            let tmp;
+            let dir = match data_dir {
+                Some(d) => d,
+                None => {
+                    tmp = std::env::temp_dir()
+                        .join(format!("urvc-bench-scale-{}", std::process::id()));
+                    tmp.clone()
+                }
+            };
+            let cfg = urvc::bench_scale::ScaleConfig {
+                episodes,
+                frames,
+                dim,
+                seed,
+                params: ec.params(),
+                engine: urvc::corpus::EngineMode::from_config(&ec),
+                threads,
+                checkpoints: vec![100, 300, 1000, 3000, 10_000, 30_000],
+                window: 50,
+                data_dir: dir.clone(),
+            };
+            let bar = ProgressBar::new(episodes as u64).with_style(
+                ProgressStyle::with_template(
+                    "bench scale [{bar:30}] {pos}/{len} episodes, {elapsed} elapsed, eta {eta}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            );
+            let r = urvc::bench_scale::bench_scale(&cfg, &mut |d| bar.set_position(d as u64));
+            bar.finish_and_clear();
+            let _ = std::fs::remove_dir_all(&dir);
+            let r = r.map_err(BadInput)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
+            eprintln!("| episodes | frames | engine | elapsed (s) | update p50 (ms) | p95 (ms) | max (ms) | peak RSS (MiB) | raw f16 (MiB) |");
+            eprintln!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+            for p in &r.points {
+                eprintln!(
+                    "| {} | {} | {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} |",
+                    p.episodes,
+                    p.frames,
+                    p.engine,
+                    p.elapsed_seconds,
+                    p.update_p50_ms,
+                    p.update_p95_ms,
+                    p.update_max_ms,
+                    p.peak_rss_mib,
+                    p.raw_f16_mib
+                );
+            }
+            eprintln!(
+                "total {:.0} s; peak RSS {:.0} MiB = {:.2} × the raw f16 vectors",
+                r.total_seconds, r.peak_rss_mib, r.memory_ratio
+            );
+            Ok(())
+        }
+        Command::Bench {
+            which:
                 BenchCommand::Exact {
                     episodes,
                     frames,
@@ -773,6 +1006,7 @@ fn correct(
     params: &Params,
     coverage_any: bool,
     threads: usize,
+    engine: urvc::correct::Engine,
 ) -> Result<urvc::correct::CorpusResult> {
     let total: u64 = {
         let mut per: std::collections::HashMap<&str, u64> = Default::default();
@@ -787,10 +1021,12 @@ fn correct(
     );
     bar.set_message("correcting");
     let opts = RunOptions {
+        engine,
         coverage_any,
         diagnostics: coverage_any,
         corpus_version: 0,
         threads,
+        keep_used: false,
     };
     let res = correct_corpus(episodes, params, opts, &mut |d, _| {
         if d % 64 == 0 {

@@ -212,6 +212,12 @@ fn poisson(rng: &mut ChaCha8Rng, mean: f64) -> usize {
 
 /// Generates a corpus. Episode ids are `synth-<seed>-<index>`.
 pub fn generate(cfg: &SynthConfig) -> Vec<EpisodeRecord> {
+    generate_iter(cfg).collect()
+}
+
+/// [`generate`], one episode at a time (the same episodes, for corpora too big to hold).
+pub fn generate_iter(cfg: &SynthConfig) -> impl Iterator<Item = EpisodeRecord> {
+    let cfg = cfg.clone();
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let dim = cfg.dim.max(1);
     let curve = ProgressCurve::new(&mut rng, dim);
@@ -222,46 +228,45 @@ pub fn generate(cfg: &SynthConfig) -> Vec<EpisodeRecord> {
     };
     let step = cfg.frame_step.max(1);
     let mut phi = vec![0.0f64; dim];
-    (0..cfg.episodes)
-        .map(|e| {
-            let speed = 1.0 + cfg.speed_jitter * rng.random_range(-1.0..=1.0);
-            let stored = ((cfg.frames.max(1) as f64) / speed.max(0.05)).round() as usize;
-            let recorded = stored.max(1) * step;
-            let p = progress_curve(&mut rng, recorded, cfg);
-            let app_scale = cfg.appearance / (dim as f64).sqrt();
-            let appearance: Vec<f64> = (0..dim)
-                .map(|_| StandardNormal.sample(&mut rng))
-                .map(|x: f64| x * app_scale)
+    (0..cfg.episodes).map(move |e| {
+        let cfg = &cfg;
+        let speed = 1.0 + cfg.speed_jitter * rng.random_range(-1.0..=1.0);
+        let stored = ((cfg.frames.max(1) as f64) / speed.max(0.05)).round() as usize;
+        let recorded = stored.max(1) * step;
+        let p = progress_curve(&mut rng, recorded, cfg);
+        let app_scale = cfg.appearance / (dim as f64).sqrt();
+        let appearance: Vec<f64> = (0..dim)
+            .map(|_| StandardNormal.sample(&mut rng))
+            .map(|x: f64| x * app_scale)
+            .collect();
+        let noise_scale = cfg.noise / (dim as f64).sqrt();
+        let frame_index: Vec<u64> = (0..recorded).step_by(step).map(|k| k as u64).collect();
+        let mut embeddings = Vec::with_capacity(frame_index.len());
+        let mut truth = Vec::with_capacity(frame_index.len());
+        for &k in &frame_index {
+            let pk = p[k as usize];
+            curve.at(pk, &mut phi);
+            let row: Vec<f32> = (0..dim)
+                .map(|d| {
+                    let n: f64 = StandardNormal.sample(&mut rng);
+                    (cfg.progress_weight * phi[d] + appearance[d] + shared[d] + noise_scale * n)
+                        as f32
+                })
                 .collect();
-            let noise_scale = cfg.noise / (dim as f64).sqrt();
-            let frame_index: Vec<u64> = (0..recorded).step_by(step).map(|k| k as u64).collect();
-            let mut embeddings = Vec::with_capacity(frame_index.len());
-            let mut truth = Vec::with_capacity(frame_index.len());
-            for &k in &frame_index {
-                let pk = p[k as usize];
-                curve.at(pk, &mut phi);
-                let row: Vec<f32> = (0..dim)
-                    .map(|d| {
-                        let n: f64 = StandardNormal.sample(&mut rng);
-                        (cfg.progress_weight * phi[d] + appearance[d] + shared[d] + noise_scale * n)
-                            as f32
-                    })
-                    .collect();
-                embeddings.push(row);
-                truth.push(pk);
-            }
-            EpisodeRecord {
-                episode_id: format!("synth-{}-{e:05}", cfg.seed),
-                task: Some(cfg.task.clone()),
-                embeddings: Some(embeddings),
-                frame_index: (step > 1).then_some(frame_index),
-                num_frames: (step > 1).then_some(recorded as u64),
-                progress_true: cfg.with_truth.then_some(truth),
-                meta: Some(serde_json::json!({ "synth_speed": speed, "episode_index": e })),
-                ..EpisodeRecord::default()
-            }
-        })
-        .collect()
+            embeddings.push(row);
+            truth.push(pk);
+        }
+        EpisodeRecord {
+            episode_id: format!("synth-{}-{e:05}", cfg.seed),
+            task: Some(cfg.task.clone()),
+            embeddings: Some(embeddings),
+            frame_index: (step > 1).then_some(frame_index),
+            num_frames: (step > 1).then_some(recorded as u64),
+            progress_true: cfg.with_truth.then_some(truth),
+            meta: Some(serde_json::json!({ "synth_speed": speed, "episode_index": e })),
+            ..EpisodeRecord::default()
+        }
+    })
 }
 
 #[cfg(test)]

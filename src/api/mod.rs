@@ -97,6 +97,7 @@ pub async fn serve(
         params: config.engine.params(),
         threads: config.engine.threads(),
         keep_versions: config.server.keep_versions,
+        engine: crate::corpus::EngineMode::from_config(&config.engine),
     };
     let (corpus, writer, startup) = tokio::task::spawn_blocking(move || {
         let opened = Store::open(&data_dir)?;

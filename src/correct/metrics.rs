@@ -69,6 +69,9 @@ pub struct TaskStats {
     /// Whether the correction is informative (computed by batch runs that ask for it).
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub diagnostics: Option<super::diagnostics::Diagnostics>,
+    /// The engine that matched this task (`exact` or `hnsw`; the service reports it).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub engine: Option<String>,
 }
 
 /// The key of a coverage threshold: two decimals at least (`0.90`), three when needed.
@@ -161,6 +164,7 @@ pub fn task_stats(
         ground_truth: ground_truth(episodes, params.horizon),
         params: *params,
         diagnostics: None,
+        engine: None,
     }
 }
 

@@ -59,6 +59,9 @@ pub struct TaskResult {
     pub labels: Vec<Labels>,
     pub stats: TaskStats,
     pub work: Work,
+    /// `used[i][k]`: the matches frame `k` of the `i`-th episode used (in ingest order; slots
+    /// are ingest positions). Empty unless [`RunOptions::keep_used`].
+    pub used: Vec<Vec<Vec<matches::Match>>>,
 }
 
 /// The corrected results of a corpus: one entry per task, in order of first appearance.
@@ -83,9 +86,28 @@ impl CorpusResult {
     }
 }
 
+/// Which engine finds the episode pairs to match.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub enum Engine {
+    /// Every pair of episodes of a task (the reference).
+    #[default]
+    Exact,
+    /// The pairs the band graphs nominate ([`crate::index`]) once a task holds
+    /// `switch_frames` frames (every pair before); needs a cap `m`.
+    Hnsw {
+        index: crate::index::IndexParams,
+        switch_frames: usize,
+    },
+}
+
+/// The cap the `hnsw` engine uses when none is given (measured: bench/RESULTS.md).
+pub const DEFAULT_HNSW_TOP_M: usize = 24;
+
 /// Options of a batch run beyond the SPEC parameters.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct RunOptions {
+    /// The engine (default exact).
+    pub engine: Engine,
     /// Compute the band-free best similarity too (`coverage_any`); costs the full product.
     pub coverage_any: bool,
     /// Corpus version written into labels and stats.
@@ -94,6 +116,8 @@ pub struct RunOptions {
     pub threads: usize,
     /// Compute the diagnostics (similarity distributions, specificity, null test, verdict).
     pub diagnostics: bool,
+    /// Return the matches each frame used ([`TaskResult::used`]), e.g. to compare engines.
+    pub keep_used: bool,
 }
 
 /// Corrects every task of a corpus. Episodes are in ingest order. `progress(done, total)` is
@@ -105,6 +129,14 @@ pub fn correct_corpus(
     progress: &mut dyn FnMut(u64, u64),
 ) -> Result<CorpusResult, CorrectError> {
     params.validate().map_err(CorrectError::Params)?;
+    if let Engine::Hnsw { index: ip, .. } = &opts.engine {
+        if params.top_m.is_none() {
+            return Err(CorrectError::Params(
+                "the hnsw engine needs a cap: set top_m (--top-m)".into(),
+            ));
+        }
+        ip.validate(params.tau).map_err(CorrectError::Params)?;
+    }
     let mut order: Vec<&str> = Vec::new();
     let mut by_task: HashMap<&str, Vec<&Episode>> = HashMap::new();
     for e in episodes {
@@ -170,12 +202,21 @@ pub fn correct_task(
     let mut work = Work::default();
     let mut done = 0u64;
     let n = views.len();
-    let total = pairs(n) as usize;
-    let pair_list: Vec<(usize, usize)> = (0..n)
-        .flat_map(|a| (a + 1..n).map(move |b| (a, b)))
-        .collect();
-    let pair_at = |k: usize| pair_list[k];
     let mut mp = MatchParams::for_params(params, opts.coverage_any);
+    let pair_list: Vec<(usize, usize)> = match opts.engine {
+        Engine::Exact => (0..n)
+            .flat_map(|a| (a + 1..n).map(move |b| (a, b)))
+            .collect(),
+        Engine::Hnsw {
+            index: mut ip,
+            switch_frames,
+        } => {
+            ip.episodes_per_query = ip.episodes_per_query.max(params.top_m.unwrap_or(0));
+            crate::index::candidate_pairs(&views, params.tau, mp.keep, &ip, switch_frames)
+        }
+    };
+    let total = pair_list.len();
+    let pair_at = |k: usize| pair_list[k];
     if refine.rho_quantile.is_some() {
         // ρ is known only once every similarity is: keep everything, scored exactly.
         mp.keep = -1.0;
@@ -265,7 +306,14 @@ pub fn correct_task(
             effective.rho = *v;
         }
     }
-    let (results, used) = label_inner(&state, &slots, &g, &effective, u64::from, opts.diagnostics);
+    let (results, used) = label_inner(
+        &state,
+        &slots,
+        &g,
+        &effective,
+        u64::from,
+        opts.diagnostics || opts.keep_used,
+    );
     let labels: Vec<Labels> = episodes
         .iter()
         .zip(results)
@@ -299,6 +347,13 @@ pub fn correct_task(
         })
         .collect();
     let mut stats = metrics::task_stats(task, &metric_views, params, opts.corpus_version);
+    stats.engine = Some(
+        match opts.engine {
+            Engine::Exact => "exact",
+            Engine::Hnsw { .. } => "hnsw",
+        }
+        .to_string(),
+    );
     if opts.diagnostics {
         let inputs: Vec<diagnostics::EpisodeInput<'_>> = labels
             .iter()
@@ -331,6 +386,7 @@ pub fn correct_task(
         labels,
         stats,
         work,
+        used: if opts.keep_used { used } else { Vec::new() },
     }
 }
 

@@ -1,0 +1,245 @@
+//! `urvc bench agreement`: the `hnsw` engine against the exact engine with the same cap, on
+//! one synthetic corpus, for a grid of index settings — the trade-off table of issue 4.
+//!
+//! Agreement is measured on what the labels are made of: for every frame, the matches
+//! (episode, frame) it used under the exact engine and under hnsw (recall of
+//! representatives), the absolute difference of the corrected labels (mean and p99), and the
+//! share of frames whose positive label differs. Speed is the ratio of wall times in the same
+//! process.
+
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::correct::{correct_task, Engine, RunOptions, TaskResult};
+use crate::index::IndexParams;
+use crate::model::{Episode, Params};
+
+/// Parameters of `urvc bench agreement`.
+#[derive(Debug, Clone)]
+pub struct AgreementConfig {
+    pub episodes: usize,
+    pub frames: usize,
+    pub dim: usize,
+    pub seed: u64,
+    pub params: Params,
+    pub threads: usize,
+    /// Index settings to compare (name, settings, whether vectors are rounded to f16 first).
+    pub variants: Vec<(String, IndexParams, bool)>,
+}
+
+/// One row of the table.
+#[derive(Debug, Clone, Serialize)]
+pub struct AgreementRow {
+    pub variant: String,
+    pub index: IndexParams,
+    pub f16_vectors: bool,
+    pub seconds: f64,
+    /// hnsw wall time / exact wall time.
+    pub time_ratio: f64,
+    /// Episode pairs matched / every pair.
+    pub pairs_share: f64,
+    /// Of the matches the exact engine used, the share hnsw used too.
+    pub recall: f64,
+    pub mae: f64,
+    pub p99_abs_error: f64,
+    pub max_abs_error: f64,
+    /// Share of frames whose positive label differs from exact.
+    pub positive_differs: f64,
+}
+
+/// What `urvc bench agreement` measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct AgreementReport {
+    pub episodes: usize,
+    pub frames: usize,
+    pub dim: usize,
+    pub top_m: Option<usize>,
+    pub exact_seconds: f64,
+    pub exact_pairs: u64,
+    pub rows: Vec<AgreementRow>,
+}
+
+/// The settings grid: the default, and one knob at a time around it.
+pub fn default_variants() -> Vec<(String, IndexParams, bool)> {
+    let d = IndexParams::default();
+    vec![
+        ("default".into(), d, false),
+        ("default, f16 vectors".into(), d, true),
+        (
+            "episodes_per_query 16".into(),
+            IndexParams {
+                episodes_per_query: 16,
+                ..d
+            },
+            false,
+        ),
+        (
+            "episodes_per_query 64".into(),
+            IndexParams {
+                episodes_per_query: 64,
+                ..d
+            },
+            false,
+        ),
+        (
+            "query_stride 1".into(),
+            IndexParams {
+                query_stride: 1,
+                ..d
+            },
+            false,
+        ),
+        (
+            "query_stride 4".into(),
+            IndexParams {
+                query_stride: 4,
+                ..d
+            },
+            false,
+        ),
+        (
+            "proj_dim 64".into(),
+            IndexParams { proj_dim: 64, ..d },
+            false,
+        ),
+        (
+            "proj_dim 256".into(),
+            IndexParams { proj_dim: 256, ..d },
+            false,
+        ),
+        (
+            "no projection".into(),
+            IndexParams {
+                proj_dim: usize::MAX,
+                ..d
+            },
+            false,
+        ),
+        (
+            "band_width 0.05".into(),
+            IndexParams {
+                band_width: 0.05,
+                ..d
+            },
+            false,
+        ),
+        (
+            "links 8, ef_construction 32".into(),
+            IndexParams {
+                links: 8,
+                ef_construction: 32,
+                ..d
+            },
+            false,
+        ),
+    ]
+}
+
+fn run(episodes: &[Episode], params: &Params, engine: Engine, threads: usize) -> TaskResult {
+    let refs: Vec<&Episode> = episodes.iter().collect();
+    let opts = RunOptions {
+        engine,
+        threads,
+        keep_used: true,
+        ..RunOptions::default()
+    };
+    correct_task("bench", &refs, params, opts, &mut |_| {})
+}
+
+/// Compares `candidate` with `reference` (same corpus, same order).
+pub fn agreement(reference: &TaskResult, candidate: &TaskResult) -> (f64, f64, f64, f64, f64) {
+    let (mut hit, mut total) = (0u64, 0u64);
+    for (re, ce) in reference.used.iter().zip(&candidate.used) {
+        for (rf, cf) in re.iter().zip(ce) {
+            total += rf.len() as u64;
+            hit += rf
+                .iter()
+                .filter(|m| cf.iter().any(|c| c.episode == m.episode && c.k == m.k))
+                .count() as u64;
+        }
+    }
+    let mut err: Vec<f64> = Vec::new();
+    let (mut differs, mut frames) = (0u64, 0u64);
+    for (rl, cl) in reference.labels.iter().zip(&candidate.labels) {
+        for (a, b) in rl.corrected.iter().zip(&cl.corrected) {
+            err.push((a - b).abs());
+        }
+        for (a, b) in rl.positive.iter().zip(&cl.positive) {
+            frames += 1;
+            differs += u64::from(a != b);
+        }
+    }
+    err.sort_by(f64::total_cmp);
+    let mae = err.iter().sum::<f64>() / err.len().max(1) as f64;
+    let p99 = err
+        .get(((err.len() as f64 * 0.99).ceil() as usize).saturating_sub(1))
+        .copied()
+        .unwrap_or(0.0);
+    let max = err.last().copied().unwrap_or(0.0);
+    let recall = if total == 0 {
+        1.0
+    } else {
+        hit as f64 / total as f64
+    };
+    (recall, mae, p99, max, differs as f64 / frames.max(1) as f64)
+}
+
+/// Runs the exact engine once, then each variant, and tabulates agreement and time.
+pub fn bench_agreement(cfg: &AgreementConfig, progress: &mut dyn FnMut(&str)) -> AgreementReport {
+    let episodes = crate::bench::synth_corpus(cfg.episodes, cfg.frames, cfg.dim, cfg.seed);
+    progress("exact");
+    let t0 = Instant::now();
+    let exact = run(&episodes, &cfg.params, Engine::Exact, cfg.threads);
+    let exact_seconds = t0.elapsed().as_secs_f64();
+    let mut rows = Vec::new();
+    for (name, ip, f16) in &cfg.variants {
+        progress(name);
+        let rounded;
+        let input = if *f16 {
+            rounded = episodes
+                .iter()
+                .map(|e| {
+                    let mut e = e.clone();
+                    for v in &mut e.embeddings {
+                        *v = half::f16::from_f32(*v).to_f32();
+                    }
+                    e
+                })
+                .collect::<Vec<_>>();
+            &rounded
+        } else {
+            &episodes
+        };
+        let t = Instant::now();
+        let engine = Engine::Hnsw {
+            index: *ip,
+            switch_frames: ip.fit_frames,
+        };
+        let res = run(input, &cfg.params, engine, cfg.threads);
+        let seconds = t.elapsed().as_secs_f64();
+        let (recall, mae, p99, max, positive_differs) = agreement(&exact, &res);
+        rows.push(AgreementRow {
+            variant: name.clone(),
+            index: *ip,
+            f16_vectors: *f16,
+            seconds,
+            time_ratio: seconds / exact_seconds,
+            pairs_share: res.work.episode_pairs as f64 / exact.work.episode_pairs.max(1) as f64,
+            recall,
+            mae,
+            p99_abs_error: p99,
+            max_abs_error: max,
+            positive_differs,
+        });
+    }
+    AgreementReport {
+        episodes: cfg.episodes,
+        frames: cfg.frames,
+        dim: cfg.dim,
+        top_m: cfg.params.top_m,
+        exact_seconds,
+        exact_pairs: exact.work.episode_pairs,
+        rows,
+    }
+}

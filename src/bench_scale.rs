@@ -1,0 +1,167 @@
+//! `urvc bench scale`: streams a synthetic corpus through the service's own write path (the
+//! store, the single writer, the engine, the published snapshots), in process, one episode
+//! per write as rigs send them, and reports the per-episode update time as the corpus grows,
+//! the total wall time and the peak memory against the raw f16 size of the vectors.
+//!
+//! In process rather than over HTTP: the HTTP layer adds a constant per request (measured by
+//! `urvc bench serve`) and would double the memory of a 1.5 M-frame corpus in the generator.
+
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::corpus::{self, CorpusOptions, EngineMode};
+use crate::model::{validate, Params};
+use crate::store::Store;
+use crate::synth::{generate_iter, SynthConfig};
+
+/// Parameters of `urvc bench scale`.
+#[derive(Debug, Clone)]
+pub struct ScaleConfig {
+    pub episodes: usize,
+    pub frames: usize,
+    pub dim: usize,
+    pub seed: u64,
+    pub params: Params,
+    pub engine: EngineMode,
+    pub threads: usize,
+    /// Corpus sizes (episodes) at which a point of the curve is taken.
+    pub checkpoints: Vec<usize>,
+    /// Updates per curve point (the last ones before each checkpoint).
+    pub window: usize,
+    pub data_dir: std::path::PathBuf,
+}
+
+/// One point of the curve.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScalePoint {
+    pub episodes: usize,
+    pub frames: usize,
+    pub elapsed_seconds: f64,
+    pub update_p50_ms: f64,
+    pub update_p95_ms: f64,
+    pub update_max_ms: f64,
+    pub engine: String,
+    pub peak_rss_mib: f64,
+    pub raw_f16_mib: f64,
+}
+
+/// What `urvc bench scale` measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScaleReport {
+    pub episodes: usize,
+    pub frames: usize,
+    pub dim: usize,
+    pub total_seconds: f64,
+    pub points: Vec<ScalePoint>,
+    pub peak_rss_mib: f64,
+    pub raw_f16_mib: f64,
+    /// peak RSS / raw f16 vectors.
+    pub memory_ratio: f64,
+}
+
+/// The process's peak resident set (VmHWM), MiB; 0 where /proc is not readable.
+pub fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let at = ((sorted.len() as f64 * q).ceil() as usize).clamp(1, sorted.len()) - 1;
+    sorted[at]
+}
+
+/// Runs the stream. `progress(done)` after each episode.
+pub fn bench_scale(
+    cfg: &ScaleConfig,
+    progress: &mut dyn FnMut(usize),
+) -> Result<ScaleReport, String> {
+    let opened = Store::open(&cfg.data_dir).map_err(|e| e.to_string())?;
+    if !opened.episodes.is_empty() {
+        return Err(format!(
+            "{} is not empty: bench scale needs a fresh data directory",
+            cfg.data_dir.display()
+        ));
+    }
+    let opts = CorpusOptions {
+        params: cfg.params,
+        threads: cfg.threads,
+        keep_versions: 2,
+        engine: cfg.engine,
+    };
+    let (handle, writer, _) = corpus::start(opened, opts).map_err(|e| e.to_string())?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| e.to_string())?;
+    let synth = SynthConfig {
+        episodes: cfg.episodes,
+        frames: cfg.frames,
+        dim: cfg.dim,
+        seed: cfg.seed,
+        speed_jitter: 0.0,
+        ..SynthConfig::default()
+    };
+    let t0 = Instant::now();
+    let mut times: Vec<f64> = Vec::with_capacity(cfg.episodes);
+    let mut frames = 0usize;
+    let mut points = Vec::new();
+    for (i, rec) in generate_iter(&synth).enumerate() {
+        let e = validate(rec).map_err(|e| e.to_string())?;
+        frames += e.len();
+        let t = Instant::now();
+        rt.block_on(handle.ingest(vec![(e, None)]))
+            .map_err(|e| e.to_string())?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+        let done = i + 1;
+        progress(done);
+        if cfg.checkpoints.contains(&done) || done == cfg.episodes {
+            let from = done.saturating_sub(cfg.window.max(1));
+            let mut w: Vec<f64> = times[from..].to_vec();
+            w.sort_by(f64::total_cmp);
+            let snap = handle.latest();
+            let engine = snap
+                .tasks
+                .values()
+                .next()
+                .and_then(|t| t.stats.engine.clone())
+                .unwrap_or_default();
+            points.push(ScalePoint {
+                episodes: done,
+                frames,
+                elapsed_seconds: t0.elapsed().as_secs_f64(),
+                update_p50_ms: percentile(&w, 0.5),
+                update_p95_ms: percentile(&w, 0.95),
+                update_max_ms: w.last().copied().unwrap_or(0.0),
+                engine,
+                peak_rss_mib: peak_rss_mib(),
+                raw_f16_mib: (frames * cfg.dim * 2) as f64 / (1024.0 * 1024.0),
+            });
+        }
+    }
+    let total_seconds = t0.elapsed().as_secs_f64();
+    drop(handle);
+    let _ = writer.join();
+    let peak = peak_rss_mib();
+    let raw = (frames * cfg.dim * 2) as f64 / (1024.0 * 1024.0);
+    Ok(ScaleReport {
+        episodes: cfg.episodes,
+        frames,
+        dim: cfg.dim,
+        total_seconds,
+        points,
+        peak_rss_mib: peak,
+        raw_f16_mib: raw,
+        memory_ratio: peak / raw.max(1e-9),
+    })
+}

@@ -1,0 +1,473 @@
+//! Approximate nearest neighbours for the `hnsw` engine: one hnsw_rs graph per time band of a
+//! task, over a low-dimensional projection of the embeddings.
+//!
+//! What the graphs are for: nominating, for a new episode, the earlier episodes that can hold
+//! representatives of its frames (and, by the symmetry of similarity, the earlier frames for
+//! which the new episode is now a representative). The nominated pairs are then matched by the
+//! exact pair engine ([`crate::correct::exact::match_pair`]) on the full vectors, in both
+//! directions. So a representative, once its episode is nominated, is exactly SPEC's —
+//! argmax, ties, ρ — and the only error of this engine is an episode that should have been
+//! among a frame's top `m` and was not nominated. That error is measured (`urvc bench
+//! agreement`), not assumed.
+//!
+//! Why bands: a frame's candidates lie within `τ` of its time label. Each frame is inserted
+//! into the graph of its own band (bands are narrower than `τ`), and a query searches only the
+//! bands that overlap `[g − τ, g + τ]`, keeping hits inside the exact band. A filter inside one
+//! task-wide graph would disable hnsw_rs's early exit (see RECIPES), per-band graphs do not.
+//!
+//! Why the breadth adapts: neighbours of a frame are mostly neighbouring frames of a few very
+//! similar episodes. A query asks each overlapping band for `c` neighbours (`c` = episodes
+//! wanted per query frame) and doubles that until it has seen `c` distinct live episodes, the
+//! bands are exhausted, or the farthest neighbours can no longer reach the keep threshold (a
+//! projected distance bounds the similarity from above, see [`projection`]).
+//!
+//! Deletion: hnsw_rs cannot delete. A deleted episode's points stay in the graphs as
+//! tombstones, filtered out of every result; a band whose dead share passes
+//! [`IndexParams::rebuild_dead_share`] is rebuilt from the live episodes.
+
+pub mod projection;
+
+use std::collections::HashMap;
+
+use hnsw_rs::anndists::dist::DistL2;
+use hnsw_rs::hnsw::Hnsw;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::correct::exact::{in_band, EpisodeView};
+use crate::correct::matches::Slot;
+pub use projection::Projection;
+
+/// How the graphs are built and searched. Defaults measured with `urvc bench agreement`
+/// (bench/RESULTS.md).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IndexParams {
+    /// Width of a time band in normalised time (bands narrower than `τ`).
+    pub band_width: f64,
+    /// Components of the projection the graphs are built on (at least the dimension: no
+    /// projection, only centring).
+    pub proj_dim: usize,
+    /// hnsw_rs `max_nb_connection` (M).
+    pub links: usize,
+    /// hnsw_rs `ef_construction`.
+    pub ef_construction: usize,
+    /// hnsw_rs `ef` at search (at least the number of neighbours asked for).
+    pub ef_search: usize,
+    /// Candidate episodes each query frame nominates (`c`; at least the cap `m`).
+    pub episodes_per_query: usize,
+    /// Every `query_stride`-th frame of a new episode is a query (and its last frame):
+    /// neighbouring frames nominate the same episodes.
+    pub query_stride: usize,
+    /// Frames sampled (evenly) to fit the projection.
+    pub fit_frames: usize,
+    /// A band is rebuilt once this share of its points belongs to deleted episodes.
+    pub rebuild_dead_share: f64,
+}
+
+impl Default for IndexParams {
+    fn default() -> Self {
+        IndexParams {
+            band_width: 0.1,
+            proj_dim: 128,
+            links: 12,
+            ef_construction: 48,
+            ef_search: 64,
+            episodes_per_query: 32,
+            query_stride: 2,
+            fit_frames: 8192,
+            rebuild_dead_share: 0.25,
+        }
+    }
+}
+
+impl IndexParams {
+    /// Checks the values a user can set; the message names the key.
+    pub fn validate(&self, tau: f64) -> Result<(), String> {
+        if !(self.band_width > 0.0 && self.band_width <= 1.0) {
+            return Err(format!(
+                "index.band_width must be in (0, 1], got {}",
+                self.band_width
+            ));
+        }
+        if self.band_width > tau && tau > 0.0 {
+            tracing::debug!(
+                band_width = self.band_width,
+                tau,
+                "bands wider than tau: queries search more than they need"
+            );
+        }
+        for (name, v) in [
+            ("index.proj_dim", self.proj_dim),
+            ("index.links", self.links),
+            ("index.ef_construction", self.ef_construction),
+            ("index.ef_search", self.ef_search),
+            ("index.episodes_per_query", self.episodes_per_query),
+            ("index.query_stride", self.query_stride),
+            ("index.fit_frames", self.fit_frames),
+        ] {
+            if v == 0 {
+                return Err(format!("{name} must be at least 1"));
+            }
+        }
+        if self.links > 256 {
+            return Err(format!(
+                "index.links must be at most 256 (hnsw_rs), got {}",
+                self.links
+            ));
+        }
+        if !(self.rebuild_dead_share > 0.0 && self.rebuild_dead_share <= 1.0) {
+            return Err(format!(
+                "index.rebuild_dead_share must be in (0, 1], got {}",
+                self.rebuild_dead_share
+            ));
+        }
+        Ok(())
+    }
+
+    fn bands(&self) -> usize {
+        ((1.0 / self.band_width).ceil() as usize).max(1)
+    }
+}
+
+/// A frame as a graph holds it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct IndexedFrame {
+    pub slot: Slot,
+    pub k: u32,
+    pub g: f64,
+}
+
+/// One band's graph. Data ids are positions in `frames`.
+pub(crate) struct BandGraph {
+    pub(crate) graph: Hnsw<'static, f32, DistL2>,
+    pub(crate) frames: Vec<IndexedFrame>,
+    pub(crate) dead: usize,
+}
+
+impl BandGraph {
+    fn new(params: &IndexParams, expected: usize) -> Self {
+        BandGraph {
+            graph: Hnsw::new(
+                params.links,
+                expected.max(1024),
+                16,
+                params.ef_construction,
+                DistL2 {},
+            ),
+            frames: Vec::new(),
+            dead: 0,
+        }
+    }
+}
+
+/// A task's band graphs.
+pub struct TaskIndex {
+    params: IndexParams,
+    tau: f64,
+    /// Representatives below this similarity are never kept (the pair engine's floor).
+    keep: f64,
+    proj: Projection,
+    pub(crate) bands: Vec<BandGraph>,
+    /// Indexed by slot: whether the episode's points are live.
+    live: Vec<bool>,
+    live_count: usize,
+    /// Bands rebuilt since start (reported in stats and logs).
+    pub rebuilds: u64,
+}
+
+impl TaskIndex {
+    /// An empty index over `proj`.
+    pub fn new(params: IndexParams, tau: f64, keep: f64, proj: Projection) -> Self {
+        let bands = (0..params.bands())
+            .map(|_| BandGraph::new(&params, 0))
+            .collect();
+        TaskIndex {
+            params,
+            tau,
+            keep,
+            proj,
+            bands,
+            live: Vec::new(),
+            live_count: 0,
+            rebuilds: 0,
+        }
+    }
+
+    /// Fits the projection on an even sample of `episodes`' frames and indexes them all, in
+    /// the order given (ingest order).
+    pub fn build(
+        params: IndexParams,
+        tau: f64,
+        keep: f64,
+        episodes: &[(Slot, EpisodeView<'_>)],
+    ) -> Self {
+        let views: Vec<EpisodeView<'_>> = episodes.iter().map(|(_, v)| *v).collect();
+        let proj = fit_projection(&views, &params);
+        let mut index = TaskIndex::new(params, tau, keep, proj);
+        for (slot, v) in episodes {
+            index.insert_episode(*slot, *v);
+        }
+        index
+    }
+
+    /// The parameters the index was built with.
+    pub fn params(&self) -> &IndexParams {
+        &self.params
+    }
+
+    /// The projection the graphs are built on.
+    pub fn projection(&self) -> &Projection {
+        &self.proj
+    }
+
+    /// Live episodes indexed.
+    pub fn live_episodes(&self) -> usize {
+        self.live_count
+    }
+
+    /// Points in all graphs, dead ones included.
+    pub fn points(&self) -> usize {
+        self.bands.iter().map(|b| b.frames.len()).sum()
+    }
+
+    fn band_of(&self, g: f64) -> usize {
+        let nb = self.bands.len();
+        ((g / self.params.band_width).floor().max(0.0) as usize).min(nb - 1)
+    }
+
+    /// Adds every frame of episode `slot` to the graph of its band. Bands are filled in
+    /// parallel, each in frame order, so a graph does not depend on the thread count.
+    pub fn insert_episode(&mut self, slot: Slot, view: EpisodeView<'_>) {
+        let s = slot as usize;
+        if self.live.len() <= s {
+            self.live.resize(s + 1, false);
+        }
+        if !self.live[s] {
+            self.live[s] = true;
+            self.live_count += 1;
+        }
+        let mut y = Vec::new();
+        self.proj.project(view.embeddings, &mut y);
+        let p = self.proj.out_dim;
+        let mut per_band: Vec<Vec<u32>> = vec![Vec::new(); self.bands.len()];
+        for (k, &g) in view.g.iter().enumerate() {
+            per_band[self.band_of(g)].push(k as u32);
+        }
+        self.bands
+            .par_iter_mut()
+            .zip(per_band.par_iter())
+            .for_each(|(band, ks)| {
+                for &k in ks {
+                    let id = band.frames.len();
+                    band.frames.push(IndexedFrame {
+                        slot,
+                        k,
+                        g: view.g[k as usize],
+                    });
+                    let row = &y[k as usize * p..(k as usize + 1) * p];
+                    band.graph.insert_slice((row, id));
+                }
+            });
+    }
+
+    /// Marks episode `slot` deleted, and rebuilds the bands whose dead share passed the
+    /// threshold, re-projecting live episodes' frames from `source`.
+    pub fn remove_episode<'a>(
+        &mut self,
+        slot: Slot,
+        source: &dyn Fn(Slot) -> Option<EpisodeView<'a>>,
+    ) {
+        let s = slot as usize;
+        if s >= self.live.len() || !self.live[s] {
+            return;
+        }
+        self.live[s] = false;
+        self.live_count -= 1;
+        let mut stale = Vec::new();
+        for (b, band) in self.bands.iter_mut().enumerate() {
+            band.dead += band.frames.iter().filter(|f| f.slot == slot).count();
+            if band.dead > 0
+                && band.dead as f64 >= self.params.rebuild_dead_share * band.frames.len() as f64
+            {
+                stale.push(b);
+            }
+        }
+        for b in stale {
+            self.rebuild_band(b, source);
+        }
+    }
+
+    /// Rebuilds one band's graph from its live frames.
+    fn rebuild_band<'a>(&mut self, b: usize, source: &dyn Fn(Slot) -> Option<EpisodeView<'a>>) {
+        let old = std::mem::replace(&mut self.bands[b], BandGraph::new(&self.params, 0));
+        let dead = old.dead;
+        let mut by_slot: Vec<(Slot, Vec<IndexedFrame>)> = Vec::new();
+        for f in old.frames {
+            if !self.live.get(f.slot as usize).copied().unwrap_or(false) {
+                continue;
+            }
+            match by_slot.last_mut() {
+                Some((s, list)) if *s == f.slot => list.push(f),
+                _ => by_slot.push((f.slot, vec![f])),
+            }
+        }
+        let mut fresh = BandGraph::new(&self.params, by_slot.iter().map(|(_, l)| l.len()).sum());
+        let p = self.proj.out_dim;
+        let mut y = Vec::new();
+        for (slot, frames) in by_slot {
+            let Some(view) = source(slot) else { continue };
+            self.proj.project(view.embeddings, &mut y);
+            for f in frames {
+                let id = fresh.frames.len();
+                fresh.frames.push(f);
+                fresh
+                    .graph
+                    .insert_slice((&y[f.k as usize * p..(f.k as usize + 1) * p], id));
+            }
+        }
+        tracing::info!(
+            band = b,
+            dead,
+            live = fresh.frames.len(),
+            "band graph rebuilt without deleted episodes"
+        );
+        self.bands[b] = fresh;
+        self.rebuilds += 1;
+    }
+
+    /// The live indexed episodes nominated as holding representatives of `view`'s frames,
+    /// in slot order. With no more live episodes than a query nominates, every one is.
+    pub fn candidates(&self, view: EpisodeView<'_>) -> Vec<Slot> {
+        let c = self.params.episodes_per_query;
+        if self.live_count <= c {
+            return self.live_slots();
+        }
+        let mut y = Vec::new();
+        self.proj.project(view.embeddings, &mut y);
+        let n = view.len();
+        let mut queries: Vec<usize> = (0..n).step_by(self.params.query_stride).collect();
+        if n > 0 && queries.last() != Some(&(n - 1)) {
+            queries.push(n - 1);
+        }
+        let p = self.proj.out_dim;
+        let found: Vec<Vec<Slot>> = queries
+            .par_iter()
+            .map(|&k| self.nominate(&y[k * p..(k + 1) * p], view.g[k]))
+            .collect();
+        let mut all: Vec<Slot> = found.into_iter().flatten().collect();
+        all.sort_unstable();
+        all.dedup();
+        all
+    }
+
+    fn live_slots(&self) -> Vec<Slot> {
+        (0..self.live.len())
+            .filter(|&s| self.live[s])
+            .map(|s| s as Slot)
+            .collect()
+    }
+
+    /// The `c` live episodes closest to one projected query frame within its band.
+    ///
+    /// Each overlapping band is asked for `c` neighbours; only if all of them together hold
+    /// fewer than `c` distinct live in-band episodes is the breadth doubled (up to `8c`), and
+    /// a band stops being asked once it is exhausted or its farthest neighbour can no longer
+    /// reach the keep threshold.
+    fn nominate(&self, q: &[f32], g: f64) -> Vec<Slot> {
+        let c = self.params.episodes_per_query;
+        let first = self.band_of((g - self.tau).max(0.0));
+        let last = self.band_of((g + self.tau).min(1.0));
+        // Projected squared distance beyond which similarity cannot reach `keep`.
+        let reach = 2.0 * (1.0 - self.keep) as f32;
+        let mut best: HashMap<Slot, f32> = HashMap::new();
+        let mut open: Vec<&BandGraph> = self.bands[first..=last]
+            .iter()
+            .filter(|b| !b.frames.is_empty())
+            .collect();
+        let mut want = c;
+        while !open.is_empty() {
+            open.retain(|band| {
+                let size = band.frames.len();
+                let k = want.min(size);
+                let hits = band.graph.search(q, k, self.params.ef_search.max(k));
+                for h in &hits {
+                    let Some(f) = band.frames.get(h.d_id) else {
+                        continue;
+                    };
+                    if !self.live[f.slot as usize] || !in_band(f.g, g, self.tau) {
+                        continue;
+                    }
+                    let e = best.entry(f.slot).or_insert(f32::INFINITY);
+                    *e = e.min(h.distance);
+                }
+                let farthest = hits.last().map_or(f32::INFINITY, |h| h.distance);
+                hits.len() >= k && k < size && farthest * farthest <= reach
+            });
+            if best.len() >= c || want >= 8 * c {
+                break;
+            }
+            want *= 2;
+        }
+        let mut ranked: Vec<(Slot, f32)> = best.into_iter().collect();
+        ranked.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+        ranked.truncate(c);
+        ranked.into_iter().map(|(s, _)| s).collect()
+    }
+}
+
+/// Fits a projection on an even sample of at most `params.fit_frames` frames of `views`.
+pub fn fit_projection(views: &[EpisodeView<'_>], params: &IndexParams) -> Projection {
+    let dim = views.first().map_or(0, |v| v.dim);
+    let total: usize = views.iter().map(|v| v.len()).sum();
+    let step = total.div_ceil(params.fit_frames.max(1)).max(1);
+    let mut sample = Vec::with_capacity(total.div_ceil(step) * dim);
+    let mut i = 0usize;
+    for v in views {
+        for k in 0..v.len() {
+            if i % step == 0 {
+                sample.extend_from_slice(&v.embeddings[k * dim..(k + 1) * dim]);
+            }
+            i += 1;
+        }
+    }
+    Projection::fit(&sample, dim, params.proj_dim)
+}
+
+/// The episode pairs `(a, b)`, `a < b`, that the `hnsw` engine matches for a task whose
+/// episodes are `views` in ingest order — exactly as the service adds them one at a time:
+/// every earlier episode until the task holds `switch_frames` frames, then the graphs are
+/// built (the projection fitted on the episodes so far) and each later episode is matched
+/// against the earlier ones its frames nominate.
+pub fn candidate_pairs(
+    views: &[EpisodeView<'_>],
+    tau: f64,
+    keep: f64,
+    params: &IndexParams,
+    switch_frames: usize,
+) -> Vec<(usize, usize)> {
+    let mut index: Option<TaskIndex> = None;
+    let mut frames = 0usize;
+    let mut out = Vec::new();
+    for (b, v) in views.iter().enumerate() {
+        match index.as_mut() {
+            Some(ix) => {
+                out.extend(ix.candidates(*v).into_iter().map(|a| (a as usize, b)));
+                ix.insert_episode(b as Slot, *v);
+            }
+            None => {
+                out.extend((0..b).map(|a| (a, b)));
+                frames += v.len();
+                if frames >= switch_frames {
+                    let so_far: Vec<(Slot, EpisodeView<'_>)> = views[..=b]
+                        .iter()
+                        .enumerate()
+                        .map(|(s, v)| (s as Slot, *v))
+                        .collect();
+                    index = Some(TaskIndex::build(*params, tau, keep, &so_far));
+                }
+            }
+        }
+    }
+    out
+}
