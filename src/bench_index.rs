@@ -109,11 +109,8 @@ pub fn default_variants() -> Vec<(String, IndexParams, bool)> {
             false,
         ),
         (
-            "no projection".into(),
-            IndexParams {
-                proj_dim: usize::MAX,
-                ..d
-            },
+            "proj_dim 128".into(),
+            IndexParams { proj_dim: 128, ..d },
             false,
         ),
         (

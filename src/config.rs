@@ -214,6 +214,9 @@ impl Config {
         if let Some(v) = env("URVC_ENGINE") {
             e.kind = v;
         }
+        if let Some(v) = env("URVC_AUTO_SWITCH_FRAMES") {
+            e.auto_switch_frames = parse("URVC_AUTO_SWITCH_FRAMES", &v)?;
+        }
         if let Some(v) = env("URVC_TAU") {
             e.tau = parse("URVC_TAU", &v)?;
         }

@@ -244,7 +244,11 @@ fn auto_switches_at_the_configured_size() {
     )
     .expect("config");
     let cfg_arg = cfg.to_string_lossy().to_string();
-    let server = Server::start(tmp.path(), &[("RUST_LOG", "info")], &["--config", &cfg_arg]);
+    let server = Server::start(
+        tmp.path(),
+        &[("RUST_LOG", "info,hnsw_rs=warn")],
+        &["--config", &cfg_arg],
+    );
     let all = serve_corpus();
     let mut frames = 0usize;
     for r in &all {

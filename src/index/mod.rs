@@ -45,8 +45,11 @@ pub use projection::Projection;
 pub struct IndexParams {
     /// Width of a time band in normalised time (bands narrower than `τ`).
     pub band_width: f64,
-    /// Components of the projection the graphs are built on (at least the dimension: no
-    /// projection, only centring).
+    /// Principal components the graphs are built on; 0 (the default) or at least the
+    /// dimension: none, the graphs get the vectors as they are. Measured on synthetic
+    /// corpora whose per-episode appearance is full-rank, a projection to 64–256 components
+    /// loses a quarter of the representatives (bench/RESULTS.md); embeddings whose variance
+    /// lies in few directions can afford one.
     pub proj_dim: usize,
     /// hnsw_rs `max_nb_connection` (M).
     pub links: usize,
@@ -69,7 +72,7 @@ impl Default for IndexParams {
     fn default() -> Self {
         IndexParams {
             band_width: 0.1,
-            proj_dim: 128,
+            proj_dim: 0,
             links: 12,
             ef_construction: 48,
             ef_search: 64,
@@ -98,7 +101,6 @@ impl IndexParams {
             );
         }
         for (name, v) in [
-            ("index.proj_dim", self.proj_dim),
             ("index.links", self.links),
             ("index.ef_construction", self.ef_construction),
             ("index.ef_search", self.ef_search),

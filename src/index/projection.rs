@@ -19,16 +19,17 @@ use serde::{Deserialize, Serialize};
 pub struct Projection {
     pub in_dim: usize,
     pub out_dim: usize,
-    /// `μ`, length `in_dim`.
+    /// `μ`, length `in_dim` (empty without a projection).
     pub mean: Vec<f32>,
-    /// `B`, `out_dim × in_dim` row-major: the leading principal directions.
+    /// `B`, `out_dim × in_dim` row-major: the leading principal directions (empty without a
+    /// projection).
     pub basis: Vec<f32>,
 }
 
 impl Projection {
     /// Fits the top `out_dim` principal components of `rows` (`n × dim`, row-major). With
-    /// `out_dim ≥ dim` (or too few rows to estimate them) the projection is the identity
-    /// after centring, which loses nothing.
+    /// `out_dim` 0 or `≥ dim` (or too few rows to estimate them) there is no projection: the
+    /// graphs get the vectors as they are, which loses nothing.
     pub fn fit(rows: &[f32], dim: usize, out_dim: usize) -> Projection {
         let n = rows.len().checked_div(dim).unwrap_or(0);
         let mut mean = vec![0.0f64; dim];
@@ -39,8 +40,8 @@ impl Projection {
         }
         mean.iter_mut().for_each(|m| *m /= n.max(1) as f64);
         let mean32: Vec<f32> = mean.iter().map(|&m| m as f32).collect();
-        if out_dim >= dim || n < 2 {
-            return Projection::identity(dim, mean32);
+        if out_dim == 0 || out_dim >= dim || n < 2 {
+            return Projection::identity(dim);
         }
         let x = Mat::<f64>::from_fn(n, dim, |i, j| f64::from(rows[i * dim + j]) - mean[j]);
         let mut cov = Mat::<f64>::zeros(dim, dim);
@@ -53,7 +54,7 @@ impl Projection {
             Par::Seq,
         );
         let Ok(evd) = cov.self_adjoint_eigen(Side::Lower) else {
-            return Projection::identity(dim, mean32);
+            return Projection::identity(dim);
         };
         // Eigenvalues come in non-decreasing order: the last columns are the leading ones.
         let u = evd.U();
@@ -69,21 +70,28 @@ impl Projection {
         }
     }
 
-    fn identity(dim: usize, mean: Vec<f32>) -> Projection {
-        let mut basis = vec![0.0f32; dim * dim];
-        for i in 0..dim {
-            basis[i * dim + i] = 1.0;
-        }
+    /// No projection: vectors pass through (distances are unchanged, so nothing to centre).
+    fn identity(dim: usize) -> Projection {
         Projection {
             in_dim: dim,
             out_dim: dim,
-            mean,
-            basis,
+            mean: Vec::new(),
+            basis: Vec::new(),
         }
+    }
+
+    /// Whether vectors pass through unchanged.
+    pub fn is_identity(&self) -> bool {
+        self.basis.is_empty()
     }
 
     /// Projects `rows` (`n × in_dim`) into `out` (`n × out_dim`, row-major).
     pub fn project(&self, rows: &[f32], out: &mut Vec<f32>) {
+        if self.is_identity() {
+            out.clear();
+            out.extend_from_slice(rows);
+            return;
+        }
         let (d, p) = (self.in_dim, self.out_dim);
         let n = rows.len().checked_div(d).unwrap_or(0);
         let centred: Vec<f32> = rows
@@ -105,7 +113,7 @@ impl Projection {
 
     /// Whether this projection can take vectors of `dim` components.
     pub fn fits(&self, dim: usize) -> bool {
-        self.in_dim == dim && self.basis.len() == self.out_dim * self.in_dim
+        self.in_dim == dim && (self.is_identity() || self.basis.len() == self.out_dim * self.in_dim)
     }
 }
 
