@@ -83,9 +83,9 @@ pub fn default_variants() -> Vec<(String, IndexParams, bool)> {
             false,
         ),
         (
-            "query_stride 1".into(),
+            "query_stride 2".into(),
             IndexParams {
-                query_stride: 1,
+                query_stride: 2,
                 ..d
             },
             false,
@@ -114,9 +114,25 @@ pub fn default_variants() -> Vec<(String, IndexParams, bool)> {
             false,
         ),
         (
-            "band_width 0.05".into(),
+            "band_width 0.1".into(),
             IndexParams {
-                band_width: 0.05,
+                band_width: 0.1,
+                ..d
+            },
+            false,
+        ),
+        (
+            "insert_stride 1".into(),
+            IndexParams {
+                insert_stride: 1,
+                ..d
+            },
+            false,
+        ),
+        (
+            "insert_stride 4".into(),
+            IndexParams {
+                insert_stride: 4,
                 ..d
             },
             false,

@@ -136,7 +136,7 @@ pub fn bench_scale(
                 .next()
                 .and_then(|t| t.stats.engine.clone())
                 .unwrap_or_default();
-            points.push(ScalePoint {
+            let point = ScalePoint {
                 episodes: done,
                 frames,
                 elapsed_seconds: t0.elapsed().as_secs_f64(),
@@ -146,7 +146,17 @@ pub fn bench_scale(
                 engine,
                 peak_rss_mib: peak_rss_mib(),
                 raw_f16_mib: (frames * cfg.dim * 2) as f64 / (1024.0 * 1024.0),
-            });
+            };
+            tracing::info!(
+                episodes = point.episodes,
+                elapsed_s = format!("{:.0}", point.elapsed_seconds),
+                p50_ms = format!("{:.0}", point.update_p50_ms),
+                p95_ms = format!("{:.0}", point.update_p95_ms),
+                rss_mib = format!("{:.0}", point.peak_rss_mib),
+                engine = %point.engine,
+                "bench scale checkpoint"
+            );
+            points.push(point);
         }
     }
     let total_seconds = t0.elapsed().as_secs_f64();

@@ -929,7 +929,7 @@ fn run(cli: Cli) -> Result<()> {
                 params: ec.params(),
                 engine: urvc::corpus::EngineMode::from_config(&ec),
                 threads,
-                checkpoints: vec![100, 300, 1000, 3000, 10_000, 30_000],
+                checkpoints: vec![100, 300, 1000, 2000, 3000, 5000, 10_000, 30_000],
                 window: 50,
                 data_dir: dir.clone(),
             };

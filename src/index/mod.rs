@@ -62,6 +62,10 @@ pub struct IndexParams {
     /// Every `query_stride`-th frame of a new episode is a query (and its last frame):
     /// neighbouring frames nominate the same episodes.
     pub query_stride: usize,
+    /// Every `insert_stride`-th frame of an episode is put in the graphs (and its last one):
+    /// the graphs nominate episodes, and an episode's neighbouring frames are near-duplicates,
+    /// so indexing fewer of them costs little recall and saves insert and search time.
+    pub insert_stride: usize,
     /// Frames sampled (evenly) to fit the projection.
     pub fit_frames: usize,
     /// A band is rebuilt once this share of its points belongs to deleted episodes.
@@ -71,13 +75,14 @@ pub struct IndexParams {
 impl Default for IndexParams {
     fn default() -> Self {
         IndexParams {
-            band_width: 0.1,
+            band_width: 0.2,
             proj_dim: 0,
             links: 12,
             ef_construction: 48,
             ef_search: 64,
             episodes_per_query: 32,
-            query_stride: 2,
+            query_stride: 3,
+            insert_stride: 2,
             fit_frames: 8192,
             rebuild_dead_share: 0.25,
         }
@@ -106,6 +111,7 @@ impl IndexParams {
             ("index.ef_search", self.ef_search),
             ("index.episodes_per_query", self.episodes_per_query),
             ("index.query_stride", self.query_stride),
+            ("index.insert_stride", self.insert_stride),
             ("index.fit_frames", self.fit_frames),
         ] {
             if v == 0 {
@@ -253,8 +259,11 @@ impl TaskIndex {
         self.proj.project(view.embeddings, &mut y);
         let p = self.proj.out_dim;
         let mut per_band: Vec<Vec<u32>> = vec![Vec::new(); self.bands.len()];
+        let n = view.g.len();
         for (k, &g) in view.g.iter().enumerate() {
-            per_band[self.band_of(g)].push(k as u32);
+            if k % self.params.insert_stride.max(1) == 0 || k + 1 == n {
+                per_band[self.band_of(g)].push(k as u32);
+            }
         }
         self.bands
             .par_iter_mut()
