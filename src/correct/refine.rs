@@ -69,6 +69,22 @@ pub fn transform(episodes: &[&Episode], whiten: bool) -> Vec<Vec<f32>> {
         .collect()
 }
 
+/// `XᵀX / n` of already-centred rows `X` (n × dim): the covariance that whitening and the
+/// hnsw engine's projection both decompose.
+pub(crate) fn covariance(x: &Mat<f64>) -> Mat<f64> {
+    let (n, dim) = (x.nrows(), x.ncols());
+    let mut cov = Mat::<f64>::zeros(dim, dim);
+    matmul(
+        &mut cov,
+        Accum::Replace,
+        x.transpose(),
+        x,
+        1.0 / n.max(1) as f64,
+        Par::Seq,
+    );
+    cov
+}
+
 /// `W = U · diag(1/√(λ + ε)) · Uᵀ` from the covariance of the centred rows. ε is a small
 /// share of the mean eigenvalue, so directions with no variance are not blown up.
 fn whitening(centred: &[Vec<f64>], dim: usize, n: usize) -> Mat<f64> {
@@ -76,16 +92,7 @@ fn whitening(centred: &[Vec<f64>], dim: usize, n: usize) -> Mat<f64> {
         let rows: Vec<&[f64]> = centred.iter().flat_map(|r| r.chunks_exact(dim)).collect();
         move |i, j| rows[i][j]
     });
-    let mut cov = Mat::<f64>::zeros(dim, dim);
-    matmul(
-        &mut cov,
-        Accum::Replace,
-        x.transpose(),
-        &x,
-        1.0 / n.max(1) as f64,
-        Par::Seq,
-    );
-    let Ok(evd) = cov.self_adjoint_eigen(Side::Lower) else {
+    let Ok(evd) = covariance(&x).self_adjoint_eigen(Side::Lower) else {
         return Mat::<f64>::identity(dim, dim);
     };
     let (u, s) = (evd.U(), evd.S());

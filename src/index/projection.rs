@@ -44,16 +44,7 @@ impl Projection {
             return Projection::identity(dim);
         }
         let x = Mat::<f64>::from_fn(n, dim, |i, j| f64::from(rows[i * dim + j]) - mean[j]);
-        let mut cov = Mat::<f64>::zeros(dim, dim);
-        matmul(
-            &mut cov,
-            Accum::Replace,
-            x.transpose(),
-            &x,
-            1.0 / n as f64,
-            Par::Seq,
-        );
-        let Ok(evd) = cov.self_adjoint_eigen(Side::Lower) else {
+        let Ok(evd) = crate::correct::refine::covariance(&x).self_adjoint_eigen(Side::Lower) else {
             return Projection::identity(dim);
         };
         // Eigenvalues come in non-decreasing order: the last columns are the leading ones.
