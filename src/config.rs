@@ -5,12 +5,17 @@
 //! Every key has one environment variable, `URVC_` + the key in upper case (keys are unique
 //! across sections): `URVC_LISTEN`, `URVC_DATA_DIR`, `URVC_MAX_BODY_BYTES`, `URVC_TOKEN`,
 //! `URVC_KEEP_VERSIONS`, `URVC_ENGINE`, `URVC_TAU`, `URVC_RHO`, `URVC_TOP_M` (`none` for
-//! uncapped), `URVC_HORIZON`, `URVC_POSITIVE_FRAC`, `URVC_THREADS`.
+//! uncapped), `URVC_HORIZON`, `URVC_POSITIVE_FRAC`, `URVC_THREADS`; for recordings
+//! `URVC_MAX_RECORDING_BYTES`, `URVC_TOPICS` (comma-separated), `URVC_FPS`,
+//! `URVC_THUMBNAIL_SIZE`, and of the `[encoder]` section `URVC_MODEL` (which creates the section
+//! with SigLIP-2 defaults when the file has none) and `URVC_ORT_LIB`; the encoder's other keys
+//! are set in the file.
 
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::ingest::EncoderConfig;
 use crate::model::Params;
 
 /// Why the configuration cannot be used; each names the key or file at fault.
@@ -39,6 +44,40 @@ pub enum ConfigError {
 pub struct Config {
     pub server: ServerConfig,
     pub engine: EngineConfig,
+    pub mcap: McapConfig,
+    /// The image encoder of `POST /v1/episodes/{id}/mcap`; absent, recordings must carry
+    /// embeddings (an image topic is refused with `encoder_not_configured`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub encoder: Option<EncoderConfig>,
+}
+
+/// How `POST /v1/episodes/{id}/mcap` reads recordings (query parameters override per request).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct McapConfig {
+    /// Largest accepted recording in bytes (past it the answer is 413). Separate from
+    /// `server.max_body_bytes`: a recording streams to a temporary file, never into memory.
+    pub max_recording_bytes: u64,
+    /// Camera (or embedding) topics to read; empty: the first embedding topic, else the first
+    /// image topic.
+    pub topics: Vec<String>,
+    /// Frames kept per second of log time (0 keeps every message).
+    pub fps: f64,
+    /// Longest side in pixels of the JPEG thumbnail kept per stored frame (never upscaled);
+    /// 0 keeps none.
+    pub thumbnail_size: u32,
+}
+
+impl Default for McapConfig {
+    fn default() -> Self {
+        McapConfig {
+            // A minute of four 1080p JPEG cameras at 30 Hz is ~2 GB.
+            max_recording_bytes: 4 << 30,
+            topics: Vec::new(),
+            fps: crate::ingest::McapOptions::default().fps,
+            thumbnail_size: 128,
+        }
+    }
 }
 
 /// Where the service listens and keeps its data, and what it accepts.
@@ -179,6 +218,42 @@ impl Config {
                 message: e.to_string(),
             })
         }
+        let m = &mut self.mcap;
+        if let Some(v) = env("URVC_MAX_RECORDING_BYTES") {
+            m.max_recording_bytes = parse("URVC_MAX_RECORDING_BYTES", &v)?;
+        }
+        if let Some(v) = env("URVC_TOPICS") {
+            m.topics = v
+                .split(',')
+                .map(str::trim)
+                .filter(|t| !t.is_empty())
+                .map(String::from)
+                .collect();
+        }
+        if let Some(v) = env("URVC_FPS") {
+            m.fps = parse("URVC_FPS", &v)?;
+        }
+        if let Some(v) = env("URVC_THUMBNAIL_SIZE") {
+            m.thumbnail_size = parse("URVC_THUMBNAIL_SIZE", &v)?;
+        }
+        if let Some(v) = env("URVC_MODEL").filter(|v| !v.trim().is_empty()) {
+            match &mut self.encoder {
+                Some(enc) => enc.model = PathBuf::from(v),
+                None => self.encoder = Some(EncoderConfig::new(v)),
+            }
+        }
+        if let Some(v) = env("URVC_ORT_LIB").filter(|v| !v.trim().is_empty()) {
+            match &mut self.encoder {
+                Some(enc) => enc.ort_lib = Some(PathBuf::from(v)),
+                None => {
+                    return Err(ConfigError::Env {
+                        var: "URVC_ORT_LIB".into(),
+                        value: v,
+                        message: "no image encoder is configured: set URVC_MODEL or an [encoder] section with `model`".into(),
+                    })
+                }
+            }
+        }
         let s = &mut self.server;
         let e = &mut self.engine;
         if let Some(v) = env("URVC_LISTEN") {
@@ -268,6 +343,32 @@ impl Config {
                 self.engine.kind
             )));
         }
+        let m = &self.mcap;
+        if !(m.fps.is_finite() && m.fps >= 0.0) {
+            return Err(ConfigError::Invalid(format!(
+                "mcap.fps is {}; it must be a finite number ≥ 0 (0 keeps every frame)",
+                m.fps
+            )));
+        }
+        if m.max_recording_bytes < 1024 {
+            return Err(ConfigError::Invalid(format!(
+                "mcap.max_recording_bytes is {}; at least 1024 is needed for any recording",
+                m.max_recording_bytes
+            )));
+        }
+        if m.thumbnail_size > 1024 {
+            return Err(ConfigError::Invalid(format!(
+                "mcap.thumbnail_size is {}; thumbnails are at most 1024 px (0 keeps none)",
+                m.thumbnail_size
+            )));
+        }
+        if let Some(enc) = &self.encoder {
+            if enc.batch_size == 0 {
+                return Err(ConfigError::Invalid(
+                    "encoder.batch_size is 0; at least 1 image per call".into(),
+                ));
+            }
+        }
         if self.server.max_body_bytes < 1024 {
             return Err(ConfigError::Invalid(format!(
                 "server.max_body_bytes is {}; at least 1024 is needed for any episode",
@@ -326,6 +427,55 @@ mod tests {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/urvc.toml");
         let c = Config::load(Some(&path), |_| None, &Overrides::default()).unwrap();
         assert_eq!(c, Config::default());
+    }
+
+    #[test]
+    fn encoder_section_and_recording_keys_come_from_file_and_env() {
+        let dir = std::env::temp_dir().join(format!("urvc-config-enc-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("c.toml");
+        std::fs::write(
+            &path,
+            "[mcap]\nfps = 2.5\n[encoder]\nmodel = \"a.onnx\"\nbatch_size = 4\n",
+        )
+        .unwrap();
+        let c = Config::load(Some(&path), |_| None, &Overrides::default()).unwrap();
+        let enc = c.encoder.clone().unwrap();
+        assert_eq!(enc.model, PathBuf::from("a.onnx"));
+        assert_eq!(enc.batch_size, 4);
+        assert_eq!(enc.mean, [0.5; 3], "unset keys keep SigLIP-2's defaults");
+        assert_eq!(c.mcap.fps, 2.5);
+        assert!(c.masked().contains("a.onnx"));
+        let env = |k: &str| match k {
+            "URVC_MODEL" => Some("b.onnx".to_string()),
+            "URVC_ORT_LIB" => Some("/lib/ort.so".to_string()),
+            "URVC_TOPICS" => Some("/cam_a, /cam_b".to_string()),
+            _ => None,
+        };
+        let c = Config::load(Some(&path), env, &Overrides::default()).unwrap();
+        let enc = c.encoder.unwrap();
+        assert_eq!(enc.model, PathBuf::from("b.onnx"));
+        assert_eq!(enc.ort_lib, Some(PathBuf::from("/lib/ort.so")));
+        assert_eq!(enc.batch_size, 4);
+        assert_eq!(c.mcap.topics, vec!["/cam_a", "/cam_b"]);
+        let only_env = Config::load(
+            None,
+            |k| (k == "URVC_MODEL").then(|| "c.onnx".to_string()),
+            &Overrides::default(),
+        )
+        .unwrap();
+        assert_eq!(only_env.encoder, Some(EncoderConfig::new("c.onnx")));
+        let err = Config::load(
+            None,
+            |k| (k == "URVC_ORT_LIB").then(|| "/x.so".to_string()),
+            &Overrides::default(),
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("URVC_MODEL"), "{err}");
+        std::fs::write(&path, "[encoder]\nmodel = \"a.onnx\"\nmodle = 1\n").unwrap();
+        let err = Config::load(Some(&path), |_| None, &Overrides::default()).unwrap_err();
+        assert!(err.to_string().contains("modle"), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

@@ -3,13 +3,17 @@
 //! - [`error`]: the JSON error body every refusal uses.
 //! - [`routes`]: the handlers, auth and ETags.
 //! - [`metrics`]: the Prometheus text of `/metrics`.
+//! - [`mcap`]: recordings in (`POST /v1/episodes/{id}/mcap`) and frame thumbnails.
+//! - [`diagnostics`]: the informativeness diagnostics of `/v1/stats`, computed in the background.
 //! - [`client`]: a small HTTP client for the demo and the load generator.
 //!
 //! [`serve`] wires it together: open the store, rebuild the derived state, listen, and on
 //! SIGINT/SIGTERM stop accepting, let in-flight requests finish, drain the writer, exit.
 
 pub mod client;
+pub mod diagnostics;
 pub mod error;
+pub mod mcap;
 pub mod metrics;
 pub mod routes;
 
@@ -38,6 +42,8 @@ pub enum ServeError {
     Io(#[from] std::io::Error),
     #[error("demo: {0}")]
     Demo(String),
+    #[error("starting the image encoder ([encoder] in the config): {0}")]
+    Encoder(#[from] crate::ingest::EncoderError),
 }
 
 /// What every handler shares.
@@ -48,6 +54,10 @@ pub struct AppState {
     pub max_body_bytes: usize,
     pub history: Mutex<HistoryReader>,
     pub started: Instant,
+    /// The encoder, defaults and thumbnails of `POST /v1/episodes/{id}/mcap`.
+    pub recordings: Arc<mcap::Recordings>,
+    /// The background diagnostics of `/v1/stats`.
+    pub diagnostics: diagnostics::DiagnosticsCache,
 }
 
 /// Runs the service until SIGINT or SIGTERM, on a runtime of its own (the binary's entry).
@@ -92,6 +102,18 @@ pub async fn serve(
     ready: Option<tokio::sync::oneshot::Sender<SocketAddr>>,
 ) -> Result<(), ServeError> {
     tracing::info!("effective configuration:\n{}", config.masked());
+    // The encoder first: a missing model or ONNX Runtime library stops the start with a
+    // message naming the file, before anything else is opened.
+    let encoder = match config.encoder.clone() {
+        Some(cfg) => {
+            let enc = tokio::task::spawn_blocking(move || crate::ingest::Encoder::load(&cfg))
+                .await
+                .map_err(|e| ServeError::Io(std::io::Error::other(e)))??;
+            tracing::info!("image encoder loaded: {enc:?}");
+            Some(Arc::new(enc))
+        }
+        None => None,
+    };
     let data_dir = config.server.data_dir.clone();
     let opts = CorpusOptions {
         params: config.engine.params(),
@@ -128,6 +150,17 @@ pub async fn serve(
         );
     }
     let history = HistoryReader::open(&config.server.data_dir)?;
+    let recordings = {
+        let config = config.clone();
+        let snap = corpus.latest();
+        tokio::task::spawn_blocking(move || {
+            let r = mcap::Recordings::open(&config, encoder)?;
+            r.adopt(&snap)?;
+            Ok::<_, StoreError>(r)
+        })
+        .await
+        .map_err(|e| ServeError::Io(std::io::Error::other(e)))??
+    };
     if config.server.token.is_none() {
         tracing::warn!(
             "NO WRITE TOKEN IS CONFIGURED: anyone who can reach {} can POST and DELETE episodes. Set URVC_TOKEN (or server.token) to require `Authorization: Bearer <token>`.",
@@ -140,7 +173,10 @@ pub async fn serve(
         max_body_bytes: config.server.max_body_bytes,
         history: Mutex::new(history),
         started: Instant::now(),
+        recordings: Arc::new(recordings),
+        diagnostics: diagnostics::DiagnosticsCache::start(config.engine.params())?,
     });
+    mcap::spawn_sweeper(&state);
     let app = routes::router(Arc::clone(&state), config.server.max_body_bytes);
     let listener = tokio::net::TcpListener::bind(&config.server.listen)
         .await

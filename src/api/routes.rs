@@ -44,6 +44,7 @@ pub fn router(state: Arc<AppState>, max_body_bytes: usize) -> Router {
         .route("/v1/stats/history", get(get_stats_history));
     writes
         .merge(reads)
+        .merge(super::mcap::routes(Arc::clone(&state)))
         .fallback(|| async {
             ApiError::new(
                 StatusCode::NOT_FOUND,
@@ -79,7 +80,7 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 
 /// Writes need `Authorization: Bearer <token>` when a token is configured. Runs before the
 /// body is read, so an unauthenticated upload is refused without being buffered.
-async fn require_token(State(s): Shared, req: Request, next: Next) -> Response {
+pub(super) async fn require_token(State(s): Shared, req: Request, next: Next) -> Response {
     if let Some(token) = &s.token {
         let given = req
             .headers()
@@ -398,17 +399,35 @@ async fn get_stats(
                 )
             })?;
             let up = s.corpus.task_settled(&t);
-            let etag = format!("\"s{}-{}\"", task.version, u8::from(up));
+            let diag = s.diagnostics.view(task);
+            let etag = format!("\"s{}-{}-{}\"", task.version, u8::from(up), diag.tag());
             Ok(with_etag(&etag, &headers, || {
                 let mut v = serde_json::to_value(&task.stats).unwrap_or_default();
                 v["up_to_date"] = up.into();
+                diag.annotate(&mut v);
                 serde_json::to_vec(&v).unwrap_or_default()
             }))
         }
         None => {
-            let etag = format!("\"a{}\"", snap.version);
+            let diags: Vec<_> = snap.tasks.values().map(|t| s.diagnostics.view(t)).collect();
+            let tags = {
+                use std::hash::{Hash, Hasher};
+                let mut h = std::collections::hash_map::DefaultHasher::new();
+                diags.iter().for_each(|d| d.tag().hash(&mut h));
+                h.finish()
+            };
+            let etag = format!("\"a{}-{tags:x}\"", snap.version);
             Ok(with_etag(&etag, &headers, || {
-                let tasks: Vec<_> = snap.tasks.values().map(|t| &t.stats).collect();
+                let tasks: Vec<_> = snap
+                    .tasks
+                    .values()
+                    .zip(&diags)
+                    .map(|(t, d)| {
+                        let mut v = serde_json::to_value(&t.stats).unwrap_or_default();
+                        d.annotate(&mut v);
+                        v
+                    })
+                    .collect();
                 serde_json::to_vec(&serde_json::json!({
                     "corpus_version": snap.version,
                     "tasks": tasks,

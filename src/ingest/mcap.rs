@@ -143,6 +143,37 @@ pub fn episode_from_mcap_with_progress(
     encoder: Option<&Encoder>,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<EpisodeRecord, IngestError> {
+    episode_from_mcap_with(
+        path,
+        opts,
+        encoder,
+        McapHooks {
+            progress,
+            frame_image: None,
+        },
+    )
+}
+
+/// A callback given each stored frame's position and decoded picture.
+pub type FrameImageHook<'a> = &'a mut dyn FnMut(usize, &RgbImage);
+
+/// What a caller sees of a recording as it is read, besides the episode.
+pub struct McapHooks<'a> {
+    /// Called with `(done, total)` frames as they are embedded.
+    pub progress: &'a mut dyn FnMut(usize, usize),
+    /// Called with each stored frame's position `k` and its decoded picture (of the first
+    /// topic), when the frames come from images; the pictures of a frame are seen once each,
+    /// in no particular order of `k`.
+    pub frame_image: Option<FrameImageHook<'a>>,
+}
+
+/// [`episode_from_mcap`] with [`McapHooks`].
+pub fn episode_from_mcap_with(
+    path: &Path,
+    opts: &McapOptions,
+    encoder: Option<&Encoder>,
+    hooks: McapHooks<'_>,
+) -> Result<EpisodeRecord, IngestError> {
     let io_err = |source| IngestError::Io {
         path: path.to_path_buf(),
         source,
@@ -163,7 +194,7 @@ pub fn episode_from_mcap_with_progress(
     // this call and deleted only after it. The map lives only inside this call, and everything
     // built from it is copied out.
     let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io_err)?;
-    episode_from_mcap_bytes(&map, &name, opts, encoder, progress)
+    episode_from_mcap_bytes(&map, &name, opts, encoder, hooks)
 }
 
 /// The same over a recording already in memory; `name` is used in error messages.
@@ -172,8 +203,12 @@ pub fn episode_from_mcap_bytes(
     name: &str,
     opts: &McapOptions,
     encoder: Option<&Encoder>,
-    progress: &mut dyn FnMut(usize, usize),
+    hooks: McapHooks<'_>,
 ) -> Result<EpisodeRecord, IngestError> {
+    let McapHooks {
+        progress,
+        mut frame_image,
+    } = hooks;
     if !(opts.fps.is_finite() && opts.fps >= 0.0) {
         return Err(IngestError::BadOption(format!(
             "fps must be a finite number ≥ 0 (0 keeps every frame), got {}",
@@ -314,6 +349,11 @@ pub fn episode_from_mcap_bytes(
             progress(done, total);
         } else {
             let img = decode_image(topic, index, data)?;
+            if let Some(f) = frame_image.as_mut() {
+                for s in slots.iter().filter(|s| s.part == 0) {
+                    f(s.frame, &img);
+                }
+            }
             if batch.push(slots, &img) {
                 done += batch.flush(&mut parts)?;
                 progress(done, total);

@@ -4,6 +4,7 @@
 //!   at run time, with its preprocessing; shared by reference across requests.
 //! - [`mcap`]: reads an MCAP recording (memory-mapped) into an [`EpisodeRecord`]: picks the
 //!   camera or embedding topic, subsamples to a frame rate, decodes and embeds the images.
+//! - [`thumbnail`]: the small JPEG kept per stored frame of an image recording.
 //! - [`decode`]: the hand-written decoders of the few message layouts read (protobuf and JSON
 //!   `foxglove.CompressedImage`, ROS 2 CDR `sensor_msgs` images and `std_msgs` float arrays).
 //! - [`bench`]: `urvc bench embed`, the encoder against Python onnxruntime on the same images.
@@ -17,11 +18,15 @@ pub mod bench;
 pub mod decode;
 pub mod encoder;
 pub mod mcap;
+pub mod thumbnail;
 
 use std::path::PathBuf;
 
 pub use self::encoder::{Encoder, EncoderConfig, EncoderError, ResizeFilter};
-pub use self::mcap::{episode_from_mcap, episode_from_mcap_with_progress, McapOptions};
+pub use self::mcap::{
+    episode_from_mcap, episode_from_mcap_with, episode_from_mcap_with_progress, McapHooks,
+    McapOptions,
+};
 
 use crate::model::InputError;
 

@@ -1,5 +1,6 @@
 //! Durable state: SQLite (schema in `migrations/`) for tasks, episodes, corpus versions and
-//! the stats history, and append-only vector segments ([`segment`]) read through mmap.
+//! the stats history, and append-only vector segments ([`segment`]) read through mmap;
+//! [`thumbnails`] keeps the frame previews of episodes that came from images.
 //!
 //! An ingest is one durable step: the vectors are appended and fsynced first, then the
 //! episode rows and the new version are committed in one SQLite transaction (WAL,
@@ -10,6 +11,7 @@
 //! Calls here block (fsync, SQLite): the service calls them from its writer thread only.
 
 pub mod segment;
+pub mod thumbnails;
 
 use std::collections::HashMap;
 use std::fs::File;

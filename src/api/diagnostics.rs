@@ -1,0 +1,181 @@
+//! The diagnostics of `/v1/stats` (is the correction informative?), computed off the writer.
+//!
+//! The writer keeps no per-(frame, episode) similarity samples, so the service cannot update
+//! the diagnostics incrementally. Instead the batch engine runs on a task's published
+//! episodes in ingest order — exactly what `urvc stats` does on the same episodes, so the two
+//! agree — on one background thread, and the result is cached per (task, task version).
+//!
+//! Reads never wait for it: a `GET /v1/stats` that finds the cache behind the task's version
+//! queues a computation (at most one per task is queued or running; a newer request replaces
+//! a queued older one) and answers at once with the latest finished diagnostics, marked with
+//! the version they belong to:
+//!
+//! - `"diagnostics_status": "current"` — they belong to this version of the task;
+//! - `"stale"` — they belong to the older `diagnostics_version`; the current one is computing;
+//! - `"pending"` — none has finished yet (`"diagnostics": null`).
+//!
+//! Why one thread, and a plain OS thread: the computation is the full O(frames²) batch
+//! product, which must neither starve the writer and the HTTP workers of the two cores nor
+//! hold up shutdown (a detached thread ends with the process; Tokio's blocking pool would be
+//! waited for).
+
+use std::collections::HashMap;
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+
+use crate::corpus::TaskSnapshot;
+use crate::correct::diagnostics::Diagnostics;
+use crate::correct::{correct_task, RunOptions};
+use crate::model::{Episode, Params};
+
+/// A computation to run: a task's episodes in ingest order, as of one task version.
+struct Job {
+    task: String,
+    version: u64,
+    episodes: Vec<Arc<Episode>>,
+}
+
+#[derive(Default)]
+struct TaskState {
+    /// The latest finished diagnostics and the task version they belong to.
+    done: Option<(u64, Arc<Diagnostics>)>,
+    /// The task version last queued (queued or running).
+    requested: Option<u64>,
+}
+
+type States = Arc<Mutex<HashMap<String, TaskState>>>;
+
+/// The cache and its background worker.
+pub struct DiagnosticsCache {
+    states: States,
+    jobs: Mutex<mpsc::Sender<Job>>,
+}
+
+/// What a stats answer says about a task's diagnostics.
+pub struct DiagnosticsView {
+    pub status: &'static str,
+    /// The task version the diagnostics belong to.
+    pub version: Option<u64>,
+    pub diagnostics: Option<Arc<Diagnostics>>,
+}
+
+impl DiagnosticsView {
+    /// A short tag for ETags: changes whenever the diagnostics answered change.
+    pub fn tag(&self) -> String {
+        self.version
+            .map_or_else(|| "p".to_string(), |v| v.to_string())
+    }
+
+    /// Adds `diagnostics`, `diagnostics_status` and `diagnostics_version` to a stats object.
+    pub fn annotate(&self, stats: &mut serde_json::Value) {
+        stats["diagnostics"] = self
+            .diagnostics
+            .as_deref()
+            .and_then(|d| serde_json::to_value(d).ok())
+            .unwrap_or(serde_json::Value::Null);
+        stats["diagnostics_status"] = self.status.into();
+        stats["diagnostics_version"] = self.version.into();
+    }
+}
+
+impl DiagnosticsCache {
+    /// Starts the worker, which corrects with `params` (the service's).
+    pub fn start(params: Params) -> std::io::Result<DiagnosticsCache> {
+        let states: States = Arc::default();
+        let (tx, rx) = mpsc::channel::<Job>();
+        let worker_states = Arc::clone(&states);
+        std::thread::Builder::new()
+            .name("urvc-diagnostics".into())
+            .spawn(move || worker(&rx, &worker_states, &params))?;
+        Ok(DiagnosticsCache {
+            states,
+            jobs: Mutex::new(tx),
+        })
+    }
+
+    /// The diagnostics to answer for `task` now; queues their computation when the cache is
+    /// behind the task's version.
+    pub fn view(&self, task: &TaskSnapshot) -> DiagnosticsView {
+        let mut states = self
+            .states
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let st = states.entry(task.task.clone()).or_default();
+        if let Some((v, d)) = &st.done {
+            if *v == task.version {
+                return DiagnosticsView {
+                    status: "current",
+                    version: Some(*v),
+                    diagnostics: Some(Arc::clone(d)),
+                };
+            }
+        }
+        if st.requested != Some(task.version) {
+            let mut entries: Vec<_> = task.labels.values().collect();
+            entries.sort_by_key(|e| e.seq);
+            let job = Job {
+                task: task.task.clone(),
+                version: task.version,
+                episodes: entries.iter().map(|e| Arc::clone(&e.episode)).collect(),
+            };
+            let sent = self
+                .jobs
+                .lock()
+                .map(|tx| tx.send(job).is_ok())
+                .unwrap_or(false);
+            if sent {
+                st.requested = Some(task.version);
+            } else {
+                tracing::error!("the diagnostics worker is gone; diagnostics stay as they are");
+            }
+        }
+        DiagnosticsView {
+            status: if st.done.is_some() {
+                "stale"
+            } else {
+                "pending"
+            },
+            version: st.done.as_ref().map(|(v, _)| *v),
+            diagnostics: st.done.as_ref().map(|(_, d)| Arc::clone(d)),
+        }
+    }
+}
+
+/// Runs queued jobs one at a time, newest per task first-come; ends when the cache is dropped.
+fn worker(rx: &mpsc::Receiver<Job>, states: &States, params: &Params) {
+    while let Ok(first) = rx.recv() {
+        // Coalesce: of the jobs waiting now, only the newest version of each task is run.
+        let mut batch: Vec<Job> = vec![first];
+        while let Ok(j) = rx.try_recv() {
+            match batch.iter_mut().find(|b| b.task == j.task) {
+                Some(b) if b.version < j.version => *b = j,
+                Some(_) => {}
+                None => batch.push(j),
+            }
+        }
+        for job in batch {
+            let refs: Vec<&Episode> = job.episodes.iter().map(|e| &**e).collect();
+            let opts = RunOptions {
+                coverage_any: true,
+                corpus_version: job.version,
+                threads: 1,
+                diagnostics: true,
+            };
+            // A panic in the engine must not end the worker (later versions still get theirs).
+            let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                correct_task(&job.task, &refs, params, opts, &mut |_| {})
+            }));
+            let Ok(Some(d)) = result.map(|r| r.stats.diagnostics) else {
+                tracing::error!(task = job.task, "computing the diagnostics failed");
+                continue;
+            };
+            let mut states = states
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            let st = states.entry(job.task).or_default();
+            if st.done.as_ref().is_none_or(|(v, _)| *v < job.version) {
+                st.done = Some((job.version, Arc::new(d)));
+            }
+        }
+    }
+}

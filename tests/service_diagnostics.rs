@@ -1,0 +1,170 @@
+//! The diagnostics of `/v1/stats` (issue 8, service part): a real `urvc serve` over HTTP gives
+//! the verdict and diagnostics `urvc stats` gives on the same episodes in ingest order.
+
+mod service_support;
+
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+use service_support::*;
+use urvc::model::EpisodeRecord;
+use urvc::synth::{generate, SynthConfig};
+
+fn corpus(task: &str, progress_weight: f64, shared: f64, seed: u64) -> Vec<EpisodeRecord> {
+    generate(&SynthConfig {
+        episodes: 12,
+        frames: 30,
+        dim: 24,
+        seed,
+        task: task.into(),
+        progress_weight,
+        shared,
+        ..SynthConfig::default()
+    })
+}
+
+/// `urvc stats` on `records` (in this order): the stats object of each task, by task.
+fn cli_stats(tmp: &std::path::Path, records: &[&EpisodeRecord]) -> Vec<Value> {
+    let input = tmp.join("stats-in.jsonl");
+    std::fs::write(&input, ndjson(records)).expect("write stats input");
+    let out = Command::new(BIN)
+        .args(["stats", "--input"])
+        .arg(&input)
+        .output()
+        .expect("run urvc stats");
+    assert!(
+        out.status.success(),
+        "urvc stats failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("stats line"))
+        .collect()
+}
+
+/// Polls `/v1/stats?task=` until its diagnostics belong to the task's current version (the
+/// background computation is asynchronous by design); returns the stats object.
+fn settled_stats(server: &Server, task: &str) -> Value {
+    let t0 = Instant::now();
+    let mut seen_not_current = Vec::new();
+    loop {
+        let (s, v) = server.get(&format!("/v1/stats?task={task}"));
+        assert_eq!(s, 200, "{v}");
+        let status = v["diagnostics_status"]
+            .as_str()
+            .expect("status")
+            .to_string();
+        match status.as_str() {
+            "current" => {
+                assert_eq!(
+                    v["diagnostics_version"], v["corpus_version"],
+                    "current diagnostics belong to the stats' version: {v}"
+                );
+                return v;
+            }
+            "pending" => assert!(v["diagnostics"].is_null(), "{v}"),
+            "stale" => assert!(
+                v["diagnostics_version"].as_u64() < v["corpus_version"].as_u64(),
+                "{v}"
+            ),
+            other => panic!("unknown diagnostics_status {other:?}: {v}"),
+        }
+        seen_not_current.push(status);
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "diagnostics never became current ({seen_not_current:?}); log:\n{}",
+            server.log()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn stats_carry_the_verdict_and_diagnostics_of_urvc_stats() {
+    let tmp = tempdir();
+    let server = Server::start(tmp.path(), &[], &[]);
+    // One task whose embeddings ignore progress (a shared scene vector dominates), one whose
+    // embeddings follow it.
+    let flat = corpus("flat", 0.0, 3.0, 5);
+    let good = corpus("good", 1.0, 0.0, 6);
+    let (s, v) = server.post_ndjson(&flat[..6].iter().collect::<Vec<_>>());
+    assert_eq!(s, 201, "{v}");
+    let (s, v) = server.post_ndjson(&good.iter().collect::<Vec<_>>());
+    assert_eq!(s, 201, "{v}");
+    for r in &flat[6..] {
+        let (s, v) = server.post_one(r);
+        assert_eq!(s, 201, "{v}");
+    }
+    let flat_order: Vec<&EpisodeRecord> = flat.iter().collect();
+    let good_order: Vec<&EpisodeRecord> = good.iter().collect();
+    for (task, order, informative) in [("flat", &flat_order, false), ("good", &good_order, true)] {
+        let served = settled_stats(&server, task);
+        let d = &served["diagnostics"];
+        assert_eq!(
+            d["informative"],
+            Value::Bool(informative),
+            "task {task}: {d}"
+        );
+        assert!(
+            d["reason"].as_str().is_some_and(|r| r.len() > 10),
+            "task {task}: a reason in words: {d}"
+        );
+        let cli = cli_stats(tmp.path(), order);
+        assert_eq!(cli.len(), 1);
+        assert_eq!(
+            d, &cli[0]["diagnostics"],
+            "task {task}: served diagnostics equal urvc stats on the same episodes"
+        );
+    }
+    // The all-tasks answer carries them too.
+    let (s, all) = server.get("/v1/stats");
+    assert_eq!(s, 200);
+    let tasks = all["tasks"].as_array().expect("tasks");
+    assert_eq!(tasks.len(), 2);
+    for t in tasks {
+        assert_eq!(t["diagnostics_status"], "current", "{t}");
+        assert_eq!(
+            t["diagnostics"]["informative"],
+            Value::Bool(t["task"] == "good"),
+            "{t}"
+        );
+    }
+}
+
+#[test]
+fn diagnostics_follow_the_corpus_after_a_deletion() {
+    let tmp = tempdir();
+    let server = Server::start(tmp.path(), &[], &[]);
+    let good = corpus("good", 1.0, 0.0, 9);
+    let (s, v) = server.post_ndjson(&good.iter().collect::<Vec<_>>());
+    assert_eq!(s, 201, "{v}");
+    let before = settled_stats(&server, "good");
+    // An unchanged corpus answers 304 to a client holding the ETag.
+    let etag = agent()
+        .get(&server.url("/v1/stats?task=good"))
+        .call()
+        .expect("stats")
+        .header("ETag")
+        .expect("etag")
+        .to_string();
+    let r = agent()
+        .get(&server.url("/v1/stats?task=good"))
+        .set("If-None-Match", &etag)
+        .call()
+        .expect("stats");
+    assert_eq!(r.status(), 304);
+    let deleted = &good[3].episode_id;
+    let (s, v) = server.delete(deleted);
+    assert_eq!(s, 200, "{v}");
+    let after = settled_stats(&server, "good");
+    assert!(after["corpus_version"].as_u64() > before["corpus_version"].as_u64());
+    let rest: Vec<&EpisodeRecord> = good.iter().filter(|r| &r.episode_id != deleted).collect();
+    let cli = cli_stats(tmp.path(), &rest);
+    assert_eq!(after["diagnostics"], cli[0]["diagnostics"]);
+    assert_ne!(
+        after["diagnostics"], before["diagnostics"],
+        "one episode fewer changes the similarity samples"
+    );
+}
