@@ -372,6 +372,7 @@ fn read_recording(rec: &Recordings, path: &Path, opts: &McapOptions) -> Result<R
     let hooks = McapHooks {
         progress: &mut |_, _| {},
         frame_image: (size > 0).then_some(&mut keep as &mut dyn FnMut(usize, &image::RgbImage)),
+        name: Some("the uploaded recording"),
     };
     let record =
         episode_from_mcap_with(path, opts, rec.encoder.as_deref(), hooks).map_err(ingest_error)?;

@@ -42,8 +42,9 @@ pub enum ServeError {
     Io(#[from] std::io::Error),
     #[error("demo: {0}")]
     Demo(String),
+    /// Not a `source`: the message already holds it, and `{:#}` would print it twice.
     #[error("starting the image encoder ([encoder] in the config): {0}")]
-    Encoder(#[from] crate::ingest::EncoderError),
+    Encoder(crate::ingest::EncoderError),
 }
 
 /// What every handler shares.
@@ -108,7 +109,8 @@ pub async fn serve(
         Some(cfg) => {
             let enc = tokio::task::spawn_blocking(move || crate::ingest::Encoder::load(&cfg))
                 .await
-                .map_err(|e| ServeError::Io(std::io::Error::other(e)))??;
+                .map_err(|e| ServeError::Io(std::io::Error::other(e)))?
+                .map_err(ServeError::Encoder)?;
             tracing::info!("image encoder loaded: {enc:?}");
             Some(Arc::new(enc))
         }

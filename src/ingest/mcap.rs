@@ -150,6 +150,7 @@ pub fn episode_from_mcap_with_progress(
         McapHooks {
             progress,
             frame_image: None,
+            name: None,
         },
     )
 }
@@ -165,6 +166,8 @@ pub struct McapHooks<'a> {
     /// topic), when the frames come from images; the pictures of a frame are seen once each,
     /// in no particular order of `k`.
     pub frame_image: Option<FrameImageHook<'a>>,
+    /// How error messages name the recording; default its path.
+    pub name: Option<&'a str>,
 }
 
 /// [`episode_from_mcap`] with [`McapHooks`].
@@ -180,7 +183,9 @@ pub fn episode_from_mcap_with(
     };
     let file = File::open(path).map_err(io_err)?;
     let len = file.metadata().map_err(io_err)?.len();
-    let name = path.display().to_string();
+    let name = hooks
+        .name
+        .map_or_else(|| path.display().to_string(), str::to_string);
     if len == 0 {
         return Err(IngestError::Corrupt {
             name,
@@ -208,6 +213,7 @@ pub fn episode_from_mcap_bytes(
     let McapHooks {
         progress,
         mut frame_image,
+        name: _,
     } = hooks;
     if !(opts.fps.is_finite() && opts.fps >= 0.0) {
         return Err(IngestError::BadOption(format!(

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Writes the MCAP fixtures of tests/ingest_mcap.rs with the real Python writers.
+"""Writes the MCAP fixtures of tests/ingest.rs and tests/ingest_http.rs with the real Python writers.
 
     python3 tests/data/make_mcap_fixtures.py OUT_DIR
 
@@ -7,6 +7,8 @@ Needs: mcap, mcap-ros2-support, mcap-protobuf-support, foxglove-schemas-protobuf
 Every image topic has FRAMES messages at 10 Hz (log time 1 s + i * 100 ms) showing the same
 FRAMES seeded pictures (H x W = 40 x 48), also written as OUT_DIR/frame_{i}.png, so that the
 lossless encodings (PNG, raw rgb8/bgr8) must give the embeddings of those files.
+large_frames.mcap holds LARGE_FRAMES larger JPEG pictures (LARGE_H x LARGE_W, also written as
+OUT_DIR/large_{i}.png) for the thumbnail tests.
 """
 import base64
 import io
@@ -23,6 +25,8 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
 FRAMES = 10
 H, W = 40, 48
+LARGE_FRAMES = 4
+LARGE_H, LARGE_W = 150, 240
 EMB_DIM = 6
 
 TIME_MSG = "int32 sec\nuint32 nanosec\n"
@@ -64,10 +68,10 @@ def stamp(i):
     return {"sec": t // 1_000_000_000, "nanosec": t % 1_000_000_000}
 
 
-def picture(i):
-    """A smooth seeded picture that changes from frame to frame (uint8 H x W x 3)."""
+def picture(i, h=H, w=W):
+    """A smooth seeded picture that changes from frame to frame (uint8 h x w x 3)."""
     rng = np.random.default_rng(100 + i)
-    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
     base = np.stack([
         128 + 100 * np.sin(x / (5 + i) + i),
         128 + 100 * np.cos(y / (4 + 0.5 * i)),
@@ -191,6 +195,19 @@ def main():
     # Embeddings as JSON {"data": [...]}.
     plain_mcap(os.path.join(out, "json_embeddings.mcap"), lambda w: write_json_topic(
         w, "/embedding", "urvc_test.Embedding", b"{}", [{"data": embedding(i)} for i in range(FRAMES)]))
+
+    # Larger JPEG frames (foxglove protobuf) for thumbnails that are downscaled.
+    with open(os.path.join(out, "large_frames.mcap"), "wb") as f:
+        w = ProtobufWriter(f)
+        for i in range(LARGE_FRAMES):
+            pic = picture(i, LARGE_H, LARGE_W)
+            Image.fromarray(pic).save(os.path.join(out, f"large_{i}.png"))
+            buf = io.BytesIO()
+            Image.fromarray(pic).save(buf, format="JPEG", quality=95)
+            msg = CompressedImage(frame_id="cam", data=buf.getvalue(), format="jpeg")
+            msg.timestamp.FromNanoseconds(log_time(i))
+            w.write_message("/camera", msg, log_time=log_time(i), publish_time=log_time(i))
+        w.finish()
 
     # Bad inputs.
     plain_mcap(os.path.join(out, "no_image.mcap"),
