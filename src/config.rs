@@ -4,7 +4,7 @@
 //!
 //! Every key has one environment variable, `URVC_` + the key in upper case (keys are unique
 //! across sections): `URVC_LISTEN`, `URVC_DATA_DIR`, `URVC_MAX_BODY_BYTES`, `URVC_TOKEN`,
-//! `URVC_KEEP_VERSIONS`, `URVC_ENGINE`, `URVC_TAU`, `URVC_RHO`, `URVC_TOP_M` (`none` for
+//! `URVC_KEEP_VERSIONS`, `URVC_DIAGNOSTICS`, `URVC_ENGINE`, `URVC_TAU`, `URVC_RHO`, `URVC_TOP_M` (`none` for
 //! uncapped), `URVC_HORIZON`, `URVC_POSITIVE_FRAC`, `URVC_THREADS`; for recordings
 //! `URVC_MAX_RECORDING_BYTES`, `URVC_TOPICS` (comma-separated), `URVC_FPS`,
 //! `URVC_THUMBNAIL_SIZE`, and of the `[encoder]` section `URVC_MODEL` (which creates the section
@@ -95,6 +95,9 @@ pub struct ServerConfig {
     pub token: Option<String>,
     /// Past corpus versions kept in memory for `GET …/labels?version=`.
     pub keep_versions: usize,
+    /// Compute the informativeness diagnostics of `/v1/stats` in the background (the batch
+    /// product of a task, once per version read); false answers them as `"off"`.
+    pub diagnostics: bool,
 }
 
 impl Default for ServerConfig {
@@ -107,6 +110,7 @@ impl Default for ServerConfig {
             max_body_bytes: 64 << 20,
             token: None,
             keep_versions: 16,
+            diagnostics: true,
         }
     }
 }
@@ -270,6 +274,9 @@ impl Config {
         }
         if let Some(v) = env("URVC_KEEP_VERSIONS") {
             s.keep_versions = parse("URVC_KEEP_VERSIONS", &v)?;
+        }
+        if let Some(v) = env("URVC_DIAGNOSTICS") {
+            s.diagnostics = parse("URVC_DIAGNOSTICS", &v)?;
         }
         if let Some(v) = env("URVC_ENGINE") {
             e.kind = v;

@@ -531,9 +531,10 @@ fn bad_recordings_are_refused_by_name_and_change_nothing() {
         &[("URVC_TOKEN", "s3cret")],
         &["--config", cfg.to_str().unwrap()],
     );
+    // (A short body: the refusal comes before the body is read.)
     let r = agent()
         .post(&server.url("/v1/episodes/x/mcap"))
-        .send_bytes(&good);
+        .send_bytes(b"MCAP");
     assert!(matches!(r, Err(ureq::Error::Status(401, _))));
     assert_eq!(corpus_state(&server), before);
 }

@@ -581,6 +581,8 @@ fn etags_answer_304_until_the_task_changes() {
         format!("/v1/episodes/{id}/labels"),
         "/v1/stats?task=fold".to_string(),
     ] {
+        // Stats carry background diagnostics: take the tag once they have caught up.
+        wait_diagnostics_current(&server, "fold");
         let r = agent().get(&server.url(&path)).call().expect("get");
         let etag = r.header("ETag").expect("etag").to_string();
         let again = agent()

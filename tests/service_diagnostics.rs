@@ -168,3 +168,17 @@ fn diagnostics_follow_the_corpus_after_a_deletion() {
         "one episode fewer changes the similarity samples"
     );
 }
+
+#[test]
+fn diagnostics_switched_off_are_answered_as_off() {
+    let tmp = tempdir();
+    let server = Server::start(tmp.path(), &[("URVC_DIAGNOSTICS", "false")], &[]);
+    let good = corpus("good", 1.0, 0.0, 3);
+    let (s, v) = server.post_ndjson(&good.iter().collect::<Vec<_>>());
+    assert_eq!(s, 201, "{v}");
+    let (s, v) = server.get("/v1/stats?task=good");
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(v["diagnostics_status"], "off", "{v}");
+    assert!(v["diagnostics"].is_null() && v["diagnostics_version"].is_null());
+    assert_eq!(v["episodes"], 12, "the stats themselves are there");
+}

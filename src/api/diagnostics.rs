@@ -12,7 +12,8 @@
 //!
 //! - `"diagnostics_status": "current"` — they belong to this version of the task;
 //! - `"stale"` — they belong to the older `diagnostics_version`; the current one is computing;
-//! - `"pending"` — none has finished yet (`"diagnostics": null`).
+//! - `"pending"` — none has finished yet (`"diagnostics": null`);
+//! - `"off"` — switched off by `server.diagnostics = false` (`"diagnostics": null`).
 //!
 //! Why one thread, and a plain OS thread: the computation is the full O(frames²) batch
 //! product, which must neither starve the writer and the HTTP workers of the two cores nor
@@ -48,7 +49,8 @@ type States = Arc<Mutex<HashMap<String, TaskState>>>;
 /// The cache and its background worker.
 pub struct DiagnosticsCache {
     states: States,
-    jobs: Mutex<mpsc::Sender<Job>>,
+    /// `None` when the diagnostics are switched off (`server.diagnostics = false`).
+    jobs: Option<Mutex<mpsc::Sender<Job>>>,
 }
 
 /// What a stats answer says about a task's diagnostics.
@@ -79,9 +81,13 @@ impl DiagnosticsView {
 }
 
 impl DiagnosticsCache {
-    /// Starts the worker, which corrects with `params` (the service's).
-    pub fn start(params: Params) -> std::io::Result<DiagnosticsCache> {
+    /// Starts the worker, which corrects with `params` (the service's); none when `enabled`
+    /// is false.
+    pub fn start(params: Params, enabled: bool) -> std::io::Result<DiagnosticsCache> {
         let states: States = Arc::default();
+        if !enabled {
+            return Ok(DiagnosticsCache { states, jobs: None });
+        }
         let (tx, rx) = mpsc::channel::<Job>();
         let worker_states = Arc::clone(&states);
         std::thread::Builder::new()
@@ -89,13 +95,20 @@ impl DiagnosticsCache {
             .spawn(move || worker(&rx, &worker_states, &params))?;
         Ok(DiagnosticsCache {
             states,
-            jobs: Mutex::new(tx),
+            jobs: Some(Mutex::new(tx)),
         })
     }
 
     /// The diagnostics to answer for `task` now; queues their computation when the cache is
     /// behind the task's version.
     pub fn view(&self, task: &TaskSnapshot) -> DiagnosticsView {
+        let Some(jobs) = &self.jobs else {
+            return DiagnosticsView {
+                status: "off",
+                version: None,
+                diagnostics: None,
+            };
+        };
         let mut states = self
             .states
             .lock()
@@ -118,11 +131,7 @@ impl DiagnosticsCache {
                 version: task.version,
                 episodes: entries.iter().map(|e| Arc::clone(&e.episode)).collect(),
             };
-            let sent = self
-                .jobs
-                .lock()
-                .map(|tx| tx.send(job).is_ok())
-                .unwrap_or(false);
+            let sent = jobs.lock().map(|tx| tx.send(job).is_ok()).unwrap_or(false);
             if sent {
                 st.requested = Some(task.version);
             } else {

@@ -305,6 +305,19 @@ fn ingest_error(e: IngestError) -> ApiError {
     }
 }
 
+/// Largest body read (and dropped) before answering a request refused on its path or query.
+const DRAIN_BYTES: usize = 1 << 20;
+
+/// Answers `err` for a request refused before its body was read, after reading a small body
+/// to its end: a server that closes the connection with unread bytes resets it, and a client
+/// still sending (one that does not use `Expect: 100-continue`) would see a broken pipe instead
+/// of the answer. A large body is not read: it is refused at once.
+async fn refuse_early(body: Body, err: ApiError) -> ApiError {
+    let drain = axum::body::to_bytes(body, DRAIN_BYTES);
+    let _ = tokio::time::timeout(Duration::from_secs(2), drain).await;
+    err
+}
+
 /// Streams the body to `path`, refusing it past `limit` bytes.
 async fn receive(body: Body, path: &Path, limit: u64) -> Result<u64, ApiError> {
     let file = tokio::fs::OpenOptions::new()
@@ -413,16 +426,6 @@ async fn post_mcap(
         .telemetry()
         .ingest_requests
         .fetch_add(1, Ordering::Relaxed);
-    if !is_valid_id(&id) {
-        return Err(ApiError::new(
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "bad_id",
-            format!(
-                "episode id {id:?} in the path must be 1–128 characters of A-Z a-z 0-9 . _ : -"
-            ),
-        ));
-    }
-    let opts = options(&s.recordings, &id, query.as_deref())?;
     let limit = s.recordings.max_bytes;
     let declared = headers
         .get(header::CONTENT_LENGTH)
@@ -431,6 +434,21 @@ async fn post_mcap(
     if declared.is_some_and(|n| n > limit) {
         return Err(too_large(limit));
     }
+    let checked = if is_valid_id(&id) {
+        options(&s.recordings, &id, query.as_deref())
+    } else {
+        Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "bad_id",
+            format!(
+                "episode id {id:?} in the path must be 1–128 characters of A-Z a-z 0-9 . _ : -"
+            ),
+        ))
+    };
+    let opts = match checked {
+        Ok(o) => o,
+        Err(e) => return Err(refuse_early(body, e).await),
+    };
     let tmp = TempFile(s.recordings.tmp_dir.join(format!(
         "{}-{}.mcap",
         std::process::id(),

@@ -176,7 +176,10 @@ pub async fn serve(
         history: Mutex::new(history),
         started: Instant::now(),
         recordings: Arc::new(recordings),
-        diagnostics: diagnostics::DiagnosticsCache::start(config.engine.params())?,
+        diagnostics: diagnostics::DiagnosticsCache::start(
+            config.engine.params(),
+            config.server.diagnostics,
+        )?,
     });
     mcap::spawn_sweeper(&state);
     let app = routes::router(Arc::clone(&state), config.server.max_body_bytes);

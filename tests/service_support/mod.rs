@@ -333,3 +333,21 @@ pub fn tempdir() -> tempfile::TempDir {
         .tempdir()
         .expect("tempdir")
 }
+
+/// Waits (bounded) until the background diagnostics of `task` belong to its current version,
+/// so that a stats answer stays the same until the corpus changes.
+pub fn wait_diagnostics_current(server: &Server, task: &str) {
+    let t0 = Instant::now();
+    loop {
+        let (s, v) = server.get(&format!("/v1/stats?task={task}"));
+        assert_eq!(s, 200, "{v}");
+        if matches!(v["diagnostics_status"].as_str(), Some("current" | "off")) {
+            return;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "diagnostics of {task} never became current: {v}"
+        );
+        std::thread::sleep(Duration::from_millis(30));
+    }
+}
