@@ -417,6 +417,13 @@ fn thumbnails_are_served_only_while_the_episode_is_stored() {
     assert_eq!(s, 200);
     assert!(image::load_from_memory(&bytes).is_ok());
     assert_eq!(thumbnail_files(&server).len(), 1);
+    // And a clean restart (labels served from the file saved at shutdown).
+    assert!(server.terminate(), "clean stop");
+    let server = Server::start(&dir, &[], &["--config", cfg.to_str().unwrap()]);
+    let (s, _, again) = thumbnail(&server, "cam-1", 9);
+    assert_eq!(s, 200);
+    assert_eq!(again, bytes);
+    assert_eq!(thumbnail_files(&server).len(), 1);
 }
 
 /// The listing and version a refused request must leave as they were.
