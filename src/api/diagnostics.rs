@@ -68,6 +68,14 @@ impl DiagnosticsView {
             .map_or_else(|| "p".to_string(), |v| v.to_string())
     }
 
+    /// One short tag for the views of several tasks (an ETag of all-task answers).
+    pub fn combined_tag(views: &[DiagnosticsView]) -> String {
+        use std::hash::{Hash, Hasher};
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        views.iter().for_each(|d| d.tag().hash(&mut h));
+        format!("{:x}", h.finish())
+    }
+
     /// Adds `diagnostics`, `diagnostics_status` and `diagnostics_version` to a stats object.
     pub fn annotate(&self, stats: &mut serde_json::Value) {
         stats["diagnostics"] = self

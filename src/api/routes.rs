@@ -410,13 +410,8 @@ async fn get_stats(
         }
         None => {
             let diags: Vec<_> = snap.tasks.values().map(|t| s.diagnostics.view(t)).collect();
-            let tags = {
-                use std::hash::{Hash, Hasher};
-                let mut h = std::collections::hash_map::DefaultHasher::new();
-                diags.iter().for_each(|d| d.tag().hash(&mut h));
-                h.finish()
-            };
-            let etag = format!("\"a{}-{tags:x}\"", snap.version);
+            let tags = super::diagnostics::DiagnosticsView::combined_tag(&diags);
+            let etag = format!("\"a{}-{tags}\"", snap.version);
             Ok(with_etag(&etag, &headers, || {
                 let tasks: Vec<_> = snap
                     .tasks
