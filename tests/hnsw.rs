@@ -36,7 +36,7 @@ fn run(episodes: &[Episode], params: &Params, engine: Engine) -> TaskResult {
 
 fn small_index() -> IndexParams {
     IndexParams {
-        episodes_per_query: 10,
+        episodes_per_query: 12,
         fit_frames: 400,
         ..IndexParams::default()
     }
