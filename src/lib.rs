@@ -26,6 +26,9 @@
 //! - [`bench_serve`]: `urvc bench serve`, a bounded loopback load generator.
 //! - [`ingest`]: images in — MCAP recordings read into episodes, camera frames embedded by an
 //!   ONNX image encoder (SigLIP-2) through ONNX Runtime loaded at run time.
+//! - [`export`]: label exports for training pipelines (LeRobot progress sidecar parquet,
+//!   openpi / χ0 task prompts, JSON Lines) at a stated corpus version, reproducible from the
+//!   store alone.
 //!
 //! The binary (`src/main.rs`) is the command line; it is the only place that prints, reads
 //! files or turns errors into exit codes.
@@ -36,6 +39,7 @@ pub mod bench_serve;
 pub mod config;
 pub mod corpus;
 pub mod correct;
+pub mod export;
 pub mod ingest;
 pub mod model;
 pub mod store;

@@ -76,6 +76,8 @@ enum Command {
     Synth(SynthArgs),
     /// Run the HTTP service: rigs POST episodes, training jobs GET corrected labels.
     Serve(ServeArgs),
+    /// Export the labels of a stored corpus at a corpus version, for training pipelines.
+    Export(ExportArgs),
     /// Embed an MCAP recording into one episode (a JSON line): its camera frames through an
     /// ONNX image encoder, or, when it carries them, its embeddings as they are.
     Embed {
@@ -567,6 +569,7 @@ fn run(cli: Cli) -> Result<()> {
             urvc::api::run(cfg, a.demo)?;
             Ok(())
         }
+        Command::Export(a) => export(a),
         Command::Embed {
             input,
             output,
@@ -862,4 +865,148 @@ fn write_lines(path: &Path, body: impl FnOnce(&mut dyn Write) -> Result<()>) -> 
         return Err(e.context(format!("writing {}", path.display())));
     }
     std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))
+}
+
+/// `urvc export`: the labels of a service's data directory at a corpus version.
+#[derive(Args)]
+struct ExportArgs {
+    /// The service's data directory (read-only; a running `urvc serve` may be using it).
+    #[arg(long)]
+    data_dir: PathBuf,
+    /// `lerobot`: a progress sidecar parquet file; `openpi`: a directory with
+    /// `meta/tasks.jsonl` and per-episode `task_index` parquet (χ0's layout); `jsonl`: the
+    /// SPEC labels, one episode per line.
+    #[arg(long, value_enum)]
+    format: ExportFormat,
+    /// Where to write: a file (`-` for stdout) for lerobot and jsonl, a new directory for openpi.
+    #[arg(long, short)]
+    output: PathBuf,
+    /// Only this task (default: every task).
+    #[arg(long)]
+    task: Option<String>,
+    /// The corpus version to export (default: the latest). The same version gives the same
+    /// bytes whenever it is exported: its episodes are those live at that version, their
+    /// labels recomputed by the exact engine with the parameters recorded then.
+    #[arg(long)]
+    version: Option<u64>,
+    /// A JSON object mapping episode ids to LeRobot episode indices (`{"id": 17}` or
+    /// `{"id": {"episode_index": 17, "dataset_from_index": 5120}}`); default `meta.episode_index`,
+    /// else ingest order.
+    #[arg(long)]
+    episode_map: Option<PathBuf>,
+    /// Worker threads for the recomputation (results do not depend on it; default all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ExportFormat {
+    Lerobot,
+    Openpi,
+    Jsonl,
+}
+
+fn export(a: ExportArgs) -> Result<()> {
+    use urvc::export::{render, EpisodeMap, ExportError, Format};
+    let format = match a.format {
+        ExportFormat::Lerobot => Format::Lerobot,
+        ExportFormat::Openpi => Format::Openpi,
+        ExportFormat::Jsonl => Format::Jsonl,
+    };
+    let bad = |e: ExportError| -> anyhow::Error {
+        match e {
+            ExportError::Parquet(_) => anyhow::Error::new(e),
+            other => BadInput(other.to_string()).into(),
+        }
+    };
+    let map = match &a.episode_map {
+        None => None,
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .map_err(|e| BadInput(format!("cannot read --episode-map {}: {e}", p.display())))?;
+            Some(
+                EpisodeMap::parse(&text)
+                    .map_err(|e| BadInput(format!("--episode-map {}: {e}", p.display())))?,
+            )
+        }
+    };
+    if format.is_directory() {
+        check_new_dir(&a.output)?;
+    }
+    let threads = a
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let mut store = urvc::export::pinned::StoreAtRest::open(&a.data_dir).map_err(bad)?;
+    let corpus = store
+        .corpus_at(a.version, a.task.as_deref(), threads)
+        .map_err(bad)?;
+    let files = render(&corpus, format, map.as_ref()).map_err(bad)?;
+    if !format.is_directory() {
+        let bytes = files.into_iter().next().map(|f| f.1).unwrap_or_default();
+        write_lines(&a.output, |w| Ok(w.write_all(&bytes)?))?;
+    } else {
+        write_dir(&a.output, &files)?;
+    }
+    eprintln!(
+        "urvc: exported corpus version {} ({} episodes) to {}",
+        corpus.corpus_version,
+        corpus.order.len(),
+        a.output.display()
+    );
+    Ok(())
+}
+
+/// Refuses an output directory that exists with something in it (an export never mixes its
+/// files with others').
+fn check_new_dir(out: &Path) -> Result<()> {
+    if out.exists()
+        && std::fs::read_dir(out)
+            .map(|mut d| d.next().is_some())
+            .unwrap_or(true)
+    {
+        return Err(BadInput(format!(
+            "--output {} exists and is not empty; remove it or choose a new directory",
+            out.display()
+        ))
+        .into());
+    }
+    Ok(())
+}
+
+/// Writes an export's files into a new directory `out`: built beside it, then renamed into
+/// place, so a failed run leaves nothing half-written.
+fn write_dir(out: &Path, files: &[(String, Vec<u8>)]) -> Result<()> {
+    check_new_dir(out)?;
+    let name = out.file_name().ok_or_else(|| {
+        BadInput(format!(
+            "--output {} is not a directory path",
+            out.display()
+        ))
+    })?;
+    let parent = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let tmp = parent.join(format!(
+        ".{}.tmp-{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
+    let written = (|| -> Result<()> {
+        for (rel, bytes) in files {
+            let path = tmp.join(rel);
+            if let Some(p) = path.parent() {
+                std::fs::create_dir_all(p).with_context(|| format!("creating {}", p.display()))?;
+            }
+            std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
+        }
+        if out.exists() {
+            std::fs::remove_dir(out).with_context(|| format!("replacing {}", out.display()))?;
+        }
+        std::fs::rename(&tmp, out).with_context(|| format!("renaming into {}", out.display()))
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    written
 }

@@ -4,6 +4,7 @@
 //! - [`routes`]: the handlers, auth and ETags.
 //! - [`metrics`]: the Prometheus text of `/metrics`.
 //! - [`client`]: a small HTTP client for the demo and the load generator.
+//! - [`ui`]: the dashboard's routes, the retrieval view, and `/v1/export`.
 //!
 //! [`serve`] wires it together: open the store, rebuild the derived state, listen, and on
 //! SIGINT/SIGTERM stop accepting, let in-flight requests finish, drain the writer, exit.
@@ -12,6 +13,7 @@ pub mod client;
 pub mod error;
 pub mod metrics;
 pub mod routes;
+pub mod ui;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -48,6 +50,10 @@ pub struct AppState {
     pub max_body_bytes: usize,
     pub history: Mutex<HistoryReader>,
     pub started: Instant,
+    /// The data directory (exports of versions no longer in memory read its store).
+    pub data_dir: std::path::PathBuf,
+    /// The matching engine, as configured (shown by the dashboard).
+    pub engine: String,
 }
 
 /// Runs the service until SIGINT or SIGTERM, on a runtime of its own (the binary's entry).
@@ -140,6 +146,8 @@ pub async fn serve(
         max_body_bytes: config.server.max_body_bytes,
         history: Mutex::new(history),
         started: Instant::now(),
+        data_dir: config.server.data_dir.clone(),
+        engine: config.engine.kind.clone(),
     });
     let app = routes::router(Arc::clone(&state), config.server.max_body_bytes);
     let listener = tokio::net::TcpListener::bind(&config.server.listen)

@@ -41,7 +41,8 @@ pub fn router(state: Arc<AppState>, max_body_bytes: usize) -> Router {
         .route("/v1/episodes/{id}", get(get_episode))
         .route("/v1/episodes/{id}/labels", get(get_labels))
         .route("/v1/stats", get(get_stats))
-        .route("/v1/stats/history", get(get_stats_history));
+        .route("/v1/stats/history", get(get_stats_history))
+        .merge(super::ui::routes());
     writes
         .merge(reads)
         .fallback(|| async {
@@ -55,6 +56,7 @@ pub fn router(state: Arc<AppState>, max_body_bytes: usize) -> Router {
             Arc::clone(&state),
             count_errors,
         ))
+        .layer(middleware::from_fn(super::ui::etag_for_json))
         .layer(DefaultBodyLimit::max(max_body_bytes))
         .with_state(state)
 }

@@ -1,0 +1,351 @@
+//! Label exports for training pipelines, at a stated corpus version.
+//!
+//! - [`pinned`]: the corpus as it was at a version, read from the store (read-only) and
+//!   corrected again by the exact engine, so an export of version `V` is the same bytes
+//!   whenever it is made, however many ingests came after.
+//! - [`lerobot`]: the LeRobot progress sidecar (one parquet file).
+//! - [`openpi`]: the openpi / χ0 prompt form (`meta/tasks.jsonl` + per-episode `task_index`
+//!   parquet in LeRobot's layout).
+//! - JSON Lines of the SPEC labels (here).
+//!
+//! An export is a list of files (relative path, bytes) built in memory from an
+//! [`ExportCorpus`]; the command line writes them under `--output`, the HTTP route answers
+//! with the one file or a tar of the directory. Nothing here depends on time, threads or
+//! hash-map order: every byte is a function of the corpus version and the parameters.
+
+pub mod lerobot;
+pub mod openpi;
+pub mod pinned;
+
+use std::collections::{BTreeMap, HashMap};
+
+use crate::corpus::Snapshot;
+use crate::model::{Labels, Params};
+
+/// Why an export could not be made. Each names what to change.
+#[derive(Debug, thiserror::Error)]
+pub enum ExportError {
+    #[error("corpus version {asked} does not exist (the latest is {latest})")]
+    UnknownVersion { asked: u64, latest: u64 },
+    #[error("corpus version {asked} is no longer kept in memory by the service (the oldest kept is {oldest_kept}) and the store could not be read to recompute it: {reason}")]
+    VersionUnreachable {
+        asked: u64,
+        oldest_kept: u64,
+        reason: String,
+    },
+    #[error("no episode of task {0:?} is stored at this corpus version")]
+    UnknownTask(String),
+    #[error("unknown export format {0:?}: expected lerobot, openpi or jsonl")]
+    UnknownFormat(String),
+    #[error("episode map: {0}")]
+    EpisodeMap(String),
+    #[error("episode_index {index} is given to both {first:?} and {second:?}; fix their meta.episode_index or the --episode-map")]
+    DuplicateEpisodeIndex {
+        index: u64,
+        first: String,
+        second: String,
+    },
+    #[error("no parameters are recorded for task {task:?} at or before corpus version {version} (the stats history of the store lacks it)")]
+    NoParams { task: String, version: u64 },
+    #[error("the store at {dir}: {message}")]
+    Store { dir: String, message: String },
+    #[error("writing parquet: {0}")]
+    Parquet(#[from] parquet::errors::ParquetError),
+}
+
+/// The export formats.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    /// LeRobot progress sidecar: one parquet file.
+    Lerobot,
+    /// openpi / χ0 prompt form: a directory (`meta/tasks.jsonl`, `data/chunk-*/episode_*.parquet`).
+    Openpi,
+    /// The SPEC labels, one JSON object per episode.
+    Jsonl,
+}
+
+impl std::str::FromStr for Format {
+    type Err = ExportError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "lerobot" => Ok(Format::Lerobot),
+            "openpi" => Ok(Format::Openpi),
+            "jsonl" => Ok(Format::Jsonl),
+            other => Err(ExportError::UnknownFormat(other.to_string())),
+        }
+    }
+}
+
+impl Format {
+    /// Whether the export is a directory of files rather than one file.
+    pub fn is_directory(self) -> bool {
+        self == Format::Openpi
+    }
+}
+
+/// One exported episode: its labels (with `corpus_version` the exported version) and what
+/// the LeRobot mapping needs.
+#[derive(Debug, Clone)]
+pub struct ExportEpisode {
+    pub labels: Labels,
+    /// The recording's length `T` (LeRobot's episode length).
+    pub num_frames: u64,
+    pub meta: Option<serde_json::Value>,
+}
+
+/// One task at the exported version: its parameters and its episodes in ingest order.
+#[derive(Debug, Clone)]
+pub struct ExportTask {
+    pub params: Params,
+    pub episodes: Vec<ExportEpisode>,
+}
+
+/// The labels of a corpus version (or of one of its tasks), ready to be written.
+#[derive(Debug, Clone)]
+pub struct ExportCorpus {
+    pub corpus_version: u64,
+    pub tasks: BTreeMap<String, ExportTask>,
+    /// Every exported episode id in ingest order (across tasks): the default LeRobot
+    /// `episode_index` is the position in this list.
+    pub order: Vec<String>,
+}
+
+impl ExportCorpus {
+    /// The export of a published snapshot (the service's labels as they are served).
+    pub fn from_snapshot(snap: &Snapshot, task: Option<&str>) -> Result<Self, ExportError> {
+        if let Some(t) = task {
+            if !snap.tasks.contains_key(t) {
+                return Err(ExportError::UnknownTask(t.to_string()));
+            }
+        }
+        let mut tasks: BTreeMap<String, ExportTask> = BTreeMap::new();
+        let mut order = Vec::new();
+        for info in snap.order.iter() {
+            if task.is_some_and(|t| t != info.task) {
+                continue;
+            }
+            let Some(ts) = snap.tasks.get(&info.task) else {
+                continue;
+            };
+            let Some(entry) = ts.labels.get(&info.episode_id) else {
+                continue;
+            };
+            let mut labels = entry.labels.clone();
+            labels.corpus_version = snap.version;
+            tasks
+                .entry(info.task.clone())
+                .or_insert_with(|| ExportTask {
+                    params: ts.stats.params,
+                    episodes: Vec::new(),
+                })
+                .episodes
+                .push(ExportEpisode {
+                    labels,
+                    num_frames: entry.episode.num_frames,
+                    meta: entry.episode.meta.clone(),
+                });
+            order.push(info.episode_id.clone());
+        }
+        Ok(ExportCorpus {
+            corpus_version: snap.version,
+            tasks,
+            order,
+        })
+    }
+
+    /// Every episode in ingest order, with its task.
+    pub fn episodes_in_order(&self) -> Vec<(&str, &ExportEpisode)> {
+        let by_id: HashMap<&str, (&str, &ExportEpisode)> = self
+            .tasks
+            .iter()
+            .flat_map(|(t, ts)| {
+                ts.episodes
+                    .iter()
+                    .map(move |e| (e.labels.episode_id.as_str(), (t.as_str(), e)))
+            })
+            .collect();
+        self.order
+            .iter()
+            .filter_map(|id| by_id.get(id.as_str()).copied())
+            .collect()
+    }
+
+    /// The parameters of each task, as JSON (for file metadata).
+    pub fn params_json(&self) -> String {
+        let m: BTreeMap<&str, &Params> = self
+            .tasks
+            .iter()
+            .map(|(t, ts)| (t.as_str(), &ts.params))
+            .collect();
+        serde_json::to_string(&m).unwrap_or_default()
+    }
+}
+
+/// Where an episode sits in the user's LeRobot dataset.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LerobotPlace {
+    pub episode_index: u64,
+    /// The dataset-wide `index` of the episode's frame 0.
+    pub from_index: u64,
+}
+
+/// A user's mapping from urvc episode ids to LeRobot places (`--episode-map FILE`): a JSON
+/// object whose values are an `episode_index`, or `{"episode_index": i, "dataset_from_index": j}`.
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeMap {
+    entries: HashMap<String, (u64, Option<u64>)>,
+}
+
+impl EpisodeMap {
+    /// Parses the mapping file's text.
+    pub fn parse(text: &str) -> Result<Self, ExportError> {
+        let v: serde_json::Value = serde_json::from_str(text).map_err(|e| {
+            ExportError::EpisodeMap(format!(
+                "not JSON ({e}); expected an object {{\"<episode_id>\": <episode_index>, …}}"
+            ))
+        })?;
+        let obj = v.as_object().ok_or_else(|| {
+            ExportError::EpisodeMap(
+                "expected a JSON object {\"<episode_id>\": <episode_index>, …}".into(),
+            )
+        })?;
+        let mut entries = HashMap::new();
+        for (id, val) in obj {
+            let bad = || {
+                ExportError::EpisodeMap(format!(
+                    "the value of {id:?} must be a non-negative integer or {{\"episode_index\": i, \"dataset_from_index\": j}}, got {val}"
+                ))
+            };
+            let entry = match val {
+                serde_json::Value::Number(n) => (n.as_u64().ok_or_else(bad)?, None),
+                serde_json::Value::Object(o) => {
+                    for k in o.keys() {
+                        if k != "episode_index" && k != "dataset_from_index" {
+                            return Err(bad());
+                        }
+                    }
+                    let i = o
+                        .get("episode_index")
+                        .and_then(serde_json::Value::as_u64)
+                        .ok_or_else(bad)?;
+                    let from = match o.get("dataset_from_index") {
+                        None => None,
+                        Some(f) => Some(f.as_u64().ok_or_else(bad)?),
+                    };
+                    (i, from)
+                }
+                _ => return Err(bad()),
+            };
+            entries.insert(id.clone(), entry);
+        }
+        Ok(EpisodeMap { entries })
+    }
+}
+
+/// Each exported episode's LeRobot place, by episode id: `episode_index` from the mapping
+/// file, else `meta.episode_index`, else the episode's position in ingest order among the
+/// exported episodes; the frame-0 `index` from the mapping's or the meta's
+/// `dataset_from_index`, else the sum of the recording lengths of the exported episodes
+/// with a smaller `episode_index` (right when the export covers the whole dataset).
+pub fn lerobot_places(
+    corpus: &ExportCorpus,
+    map: Option<&EpisodeMap>,
+) -> Result<HashMap<String, LerobotPlace>, ExportError> {
+    let mut chosen: Vec<(u64, Option<u64>, &str, u64)> = Vec::new();
+    for (pos, (_, e)) in corpus.episodes_in_order().into_iter().enumerate() {
+        let id = e.labels.episode_id.as_str();
+        let from_meta = |key: &str| {
+            e.meta
+                .as_ref()
+                .and_then(|m| m.get(key))
+                .and_then(serde_json::Value::as_u64)
+        };
+        let (index, from) = match map.and_then(|m| m.entries.get(id)) {
+            Some(&(i, f)) => (i, f.or_else(|| from_meta("dataset_from_index"))),
+            None => (
+                from_meta("episode_index").unwrap_or(pos as u64),
+                from_meta("dataset_from_index"),
+            ),
+        };
+        chosen.push((index, from, id, e.num_frames));
+    }
+    chosen.sort_by_key(|c| c.0);
+    let mut out = HashMap::with_capacity(chosen.len());
+    let mut running = 0u64;
+    for (i, w) in chosen.iter().enumerate() {
+        if i > 0 && chosen[i - 1].0 == w.0 {
+            return Err(ExportError::DuplicateEpisodeIndex {
+                index: w.0,
+                first: chosen[i - 1].2.to_string(),
+                second: w.2.to_string(),
+            });
+        }
+        out.insert(
+            w.2.to_string(),
+            LerobotPlace {
+                episode_index: w.0,
+                from_index: w.1.unwrap_or(running),
+            },
+        );
+        running += w.3;
+    }
+    Ok(out)
+}
+
+/// One file of an export: its path relative to the output, and its bytes.
+pub type ExportFile = (String, Vec<u8>);
+
+/// Builds the files of an export.
+pub fn render(
+    corpus: &ExportCorpus,
+    format: Format,
+    map: Option<&EpisodeMap>,
+) -> Result<Vec<ExportFile>, ExportError> {
+    match format {
+        Format::Jsonl => Ok(vec![("labels.jsonl".into(), jsonl(corpus))]),
+        Format::Lerobot => {
+            let places = lerobot_places(corpus, map)?;
+            Ok(vec![(
+                "progress.parquet".into(),
+                lerobot::sidecar(corpus, &places)?,
+            )])
+        }
+        Format::Openpi => {
+            let places = lerobot_places(corpus, map)?;
+            openpi::files(corpus, &places)
+        }
+    }
+}
+
+/// The SPEC labels as JSON Lines, in ingest order.
+pub fn jsonl(corpus: &ExportCorpus) -> Vec<u8> {
+    let mut out = Vec::new();
+    for (_, e) in corpus.episodes_in_order() {
+        if serde_json::to_writer(&mut out, &e.labels).is_ok() {
+            out.push(b'\n');
+        }
+    }
+    out
+}
+
+/// The files of a directory-shaped export as one tar archive, with fixed headers (no time,
+/// no owner), so equal exports give equal archives.
+pub fn tar(files: &[ExportFile]) -> std::io::Result<Vec<u8>> {
+    let mut b = ::tar::Builder::new(Vec::new());
+    for (path, bytes) in files {
+        let mut h = ::tar::Header::new_ustar();
+        h.set_size(bytes.len() as u64);
+        h.set_mode(0o644);
+        h.set_mtime(0);
+        h.set_uid(0);
+        h.set_gid(0);
+        h.set_entry_type(::tar::EntryType::Regular);
+        b.append_data(&mut h, path, bytes.as_slice())?;
+    }
+    b.into_inner()
+}
+
+/// The urvc identity written into every exported file's metadata.
+pub fn created_by() -> String {
+    format!("urvc version {}", env!("CARGO_PKG_VERSION"))
+}
