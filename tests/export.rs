@@ -171,6 +171,7 @@ fn lerobot_sidecar_reads_back_in_pyarrow_with_the_served_labels() {
     assert_eq!(md["urvc.version"], env!("CARGO_PKG_VERSION"));
     assert_eq!(md["urvc.corpus_version"], version.to_string());
     assert_eq!(md["urvc.format"], "lerobot-progress-sidecar");
+    assert_eq!(md["urvc.engine"], "exact");
     assert_eq!(
         file["created_by"],
         format!("urvc version {}", env!("CARGO_PKG_VERSION"))

@@ -194,7 +194,23 @@ async fn get_export(State(s): Shared, q: QueryResult<ExportQuery>) -> Result<Res
         })?
         .parse()?;
     let latest = s.corpus.latest();
+    // Exports are exact-engine labels, so that a version gives the same file whether it is
+    // still in memory or recomputed from the store; another engine's served labels are not
+    // exported from memory.
+    let exact = s.engine == "exact";
     let source = match q.version {
+        _ if !exact => match q.version {
+            Some(v) if v > latest.version => {
+                return Err(ExportError::UnknownVersion {
+                    asked: v,
+                    latest: latest.version,
+                }
+                .into())
+            }
+            _ => Source::Store {
+                oldest_kept: latest.version,
+            },
+        },
         None => Source::Memory(latest),
         Some(v) if v == latest.version => Source::Memory(latest),
         Some(v) => match s.corpus.version(v) {

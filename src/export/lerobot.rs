@@ -115,6 +115,7 @@ pub(crate) fn common_metadata(
         ("urvc.created_by".into(), created_by()),
         ("urvc.version".into(), env!("CARGO_PKG_VERSION").into()),
         ("urvc.format".into(), format.into()),
+        ("urvc.engine".into(), "exact".into()),
         (
             "urvc.corpus_version".into(),
             corpus.corpus_version.to_string(),

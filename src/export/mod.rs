@@ -349,3 +349,137 @@ pub fn tar(files: &[ExportFile]) -> std::io::Result<Vec<u8>> {
 pub fn created_by() -> String {
     format!("urvc version {}", env!("CARGO_PKG_VERSION"))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn episode(id: &str, num_frames: u64, meta: Option<serde_json::Value>) -> ExportEpisode {
+        ExportEpisode {
+            labels: Labels {
+                episode_id: id.into(),
+                task: "t".into(),
+                corpus_version: 1,
+                frame_index: vec![0],
+                g: vec![1.0],
+                corrected: vec![1.0],
+                advantage: vec![0.0],
+                positive: vec![true],
+                num_matches: vec![0],
+            },
+            num_frames,
+            meta,
+        }
+    }
+
+    fn corpus(eps: Vec<ExportEpisode>) -> ExportCorpus {
+        ExportCorpus {
+            corpus_version: 1,
+            order: eps.iter().map(|e| e.labels.episode_id.clone()).collect(),
+            tasks: BTreeMap::from([(
+                "t".to_string(),
+                ExportTask {
+                    params: Params::default(),
+                    episodes: eps,
+                },
+            )]),
+        }
+    }
+
+    #[test]
+    fn episode_indices_come_from_the_map_then_meta_then_ingest_order() {
+        let c = corpus(vec![
+            episode("a", 10, None),
+            episode("b", 20, Some(serde_json::json!({"episode_index": 5}))),
+            episode("c", 30, None),
+        ]);
+        let p = lerobot_places(&c, None).expect("places");
+        // a: position 0, c: position 2, b: meta 5; frame-0 index = lengths of those before.
+        assert_eq!(
+            p["a"],
+            LerobotPlace {
+                episode_index: 0,
+                from_index: 0
+            }
+        );
+        assert_eq!(
+            p["c"],
+            LerobotPlace {
+                episode_index: 2,
+                from_index: 10
+            }
+        );
+        assert_eq!(
+            p["b"],
+            LerobotPlace {
+                episode_index: 5,
+                from_index: 40
+            }
+        );
+        let map =
+            EpisodeMap::parse(r#"{"a": 9, "c": {"episode_index": 1, "dataset_from_index": 700}}"#)
+                .expect("map");
+        let p = lerobot_places(&c, Some(&map)).expect("places");
+        assert_eq!(
+            p["c"],
+            LerobotPlace {
+                episode_index: 1,
+                from_index: 700
+            }
+        );
+        assert_eq!(
+            p["b"],
+            LerobotPlace {
+                episode_index: 5,
+                from_index: 30
+            }
+        );
+        assert_eq!(
+            p["a"],
+            LerobotPlace {
+                episode_index: 9,
+                from_index: 50
+            }
+        );
+    }
+
+    #[test]
+    fn clashing_indices_and_malformed_maps_are_refused() {
+        let c = corpus(vec![
+            episode("a", 10, Some(serde_json::json!({"episode_index": 1}))),
+            episode("b", 10, None),
+        ]);
+        let e = lerobot_places(&c, None).expect_err("a and b both take 1");
+        assert!(
+            matches!(e, ExportError::DuplicateEpisodeIndex { index: 1, .. }),
+            "{e}"
+        );
+        for bad in [
+            "[1]",
+            r#"{"a": -1}"#,
+            r#"{"a": "3"}"#,
+            r#"{"a": {"episode": 1}}"#,
+            "{",
+        ] {
+            assert!(EpisodeMap::parse(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn tar_of_equal_files_is_equal_and_holds_them() {
+        let files = vec![("meta/x.txt".to_string(), b"hello".to_vec())];
+        let a = tar(&files).expect("tar");
+        assert_eq!(a, tar(&files).expect("tar"));
+        let mut ar = ::tar::Archive::new(a.as_slice());
+        let mut e = ar
+            .entries()
+            .expect("entries")
+            .next()
+            .expect("one")
+            .expect("entry");
+        assert_eq!(e.header().mtime().expect("mtime"), 0);
+        let mut s = String::new();
+        std::io::Read::read_to_string(&mut e, &mut s).expect("read");
+        assert_eq!(s, "hello");
+    }
+}
