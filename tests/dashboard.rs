@@ -488,6 +488,28 @@ fn dashboard_in_headless_chromium_shows_the_stats_and_a_frames_matches() {
         format!("{:.4}", served[episode].corrected[k])
     );
 
+    // Switching the task shows the other task's figures and episodes.
+    let other = page["otherTask"].as_str().expect("a second task");
+    let (_, other_stats) = server.get(&format!("/v1/stats?task={other}"));
+    for s in page["otherStats"].as_array().expect("stats") {
+        let k = s["key"].as_str().expect("key");
+        assert_eq!(s["value"], other_stats[k], "{other}: {k}");
+    }
+    let mut shown: Vec<String> = page["otherEpisodes"]
+        .as_array()
+        .expect("episodes")
+        .iter()
+        .map(|v| v.as_str().expect("id").to_string())
+        .collect();
+    shown.sort();
+    let mut want: Vec<String> = all
+        .iter()
+        .filter(|r| r.task.as_deref() == Some(other))
+        .map(|r| r.episode_id.clone())
+        .collect();
+    want.sort();
+    assert_eq!(shown, want);
+
     let png = std::fs::read(&shot).expect("screenshot");
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
     if std::env::var("URVC_UPDATE_SCREENSHOT").as_deref() == Ok("1") {

@@ -22,12 +22,17 @@ const ctx = await chromium.launchPersistentContext(profile, {
     "--disable-background-networking", "--disable-component-update", "--disable-sync"],
 });
 const out = { pageErrors: [], consoleErrors: [] };
+// Polls still in flight when the browser closes are aborted; those are not the page's errors.
+let closing = false;
 try {
   const page = ctx.pages()[0] ?? await ctx.newPage();
   page.setDefaultTimeout(30000);
   page.on("pageerror", e => out.pageErrors.push(String(e)));
   page.on("console", m => { if (m.type() === "error") out.consoleErrors.push(m.text() + " @ " + (m.location().url || "")); });
-  page.on("requestfailed", r => out.consoleErrors.push("request failed: " + r.url()));
+  // Chromium reports a fetch answered 304 (no body) as aborted after its response: not a failure.
+  const notModified = new Set();
+  page.on("response", r => { if (r.status() === 304) notModified.add(r.request()); });
+  page.on("requestfailed", r => { if (!closing && !notModified.has(r)) out.consoleErrors.push("request failed: " + r.url() + " " + (r.failure()?.errorText ?? "")); });
   await page.goto(base + "/");
   await page.waitForSelector("body[data-ready='1']");
   await page.waitForSelector("#stats td[data-stat]");
@@ -53,6 +58,19 @@ try {
   out.episodesAscending = await rows();
   await page.click("#episodes th[data-sort=mean_abs_correction]");
 
+  // The task selector: another task's figures replace the first's.
+  const other = out.tasks.find(t => t !== out.task);
+  if (other) {
+    await page.selectOption("#task", other);
+    await page.waitForFunction(t => document.getElementById("task-name").textContent === t, other);
+    await page.waitForSelector(`#episodes[data-task="${other}"] tbody tr[data-episode]`);
+    out.otherTask = other;
+    out.otherStats = await page.$$eval("#stats td[data-stat]", tds => tds.map(td => ({ key: td.dataset.stat, value: JSON.parse(td.dataset.value) })));
+    out.otherEpisodes = await page.$$eval("#episodes tbody tr[data-episode]", trs => trs.map(tr => tr.dataset.episode));
+    await page.selectOption("#task", out.task);
+    await page.waitForSelector(`#episodes[data-task="${out.task}"] tbody tr[data-episode]`);
+  }
+
   // Open the episode where time lied most, then click a frame in its plot.
   const first = out.episodesDefault[0].id;
   out.episode = first;
@@ -70,7 +88,9 @@ try {
     episode: tr.dataset.match, similarity: Number(tr.dataset.similarity), g: Number(tr.dataset.g), used: tr.dataset.used === "true" })));
   await page.waitForTimeout(300);
   await page.screenshot({ path: screenshot, fullPage: true });
+
 } finally {
+  closing = true;
   await ctx.close();
   rmSync(profile, { recursive: true, force: true });
 }
