@@ -6,6 +6,7 @@
 //! - [`mcap`]: recordings in (`POST /v1/episodes/{id}/mcap`) and frame thumbnails.
 //! - [`diagnostics`]: the informativeness diagnostics of `/v1/stats`, computed in the background.
 //! - [`client`]: a small HTTP client for the demo and the load generator.
+//! - [`ui`]: the dashboard's routes, the retrieval view, and `/v1/export`.
 //!
 //! [`serve`] wires it together: open the store, rebuild the derived state, listen, and on
 //! SIGINT/SIGTERM stop accepting, let in-flight requests finish, drain the writer, exit.
@@ -16,6 +17,7 @@ pub mod error;
 pub mod mcap;
 pub mod metrics;
 pub mod routes;
+pub mod ui;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -59,6 +61,10 @@ pub struct AppState {
     pub recordings: Arc<mcap::Recordings>,
     /// The background diagnostics of `/v1/stats`.
     pub diagnostics: diagnostics::DiagnosticsCache,
+    /// The data directory (exports of versions no longer in memory read its store).
+    pub data_dir: std::path::PathBuf,
+    /// The matching engine, as configured (shown by the dashboard).
+    pub engine: String,
 }
 
 /// Runs the service until SIGINT or SIGTERM, on a runtime of its own (the binary's entry).
@@ -181,6 +187,8 @@ pub async fn serve(
             config.engine.params(),
             config.server.diagnostics,
         )?,
+        data_dir: config.server.data_dir.clone(),
+        engine: config.engine.kind.clone(),
     });
     mcap::spawn_sweeper(&state);
     let app = routes::router(Arc::clone(&state), config.server.max_body_bytes);
