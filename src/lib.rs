@@ -24,7 +24,10 @@
 //!   vector segments read through mmap; fsync before acknowledgement, orphans trimmed at open.
 //! - [`corpus`]: the single writer that applies ingests and deletions incrementally (equal to
 //!   the batch engine) and publishes immutable versions that readers never wait for.
-//! - [`api`]: the axum HTTP service of SPEC §5 (`urvc serve`), thin over [`corpus`].
+//! - [`api`]: the axum HTTP service of SPEC §5 (`urvc serve`), thin over [`corpus`]: routes,
+//!   recordings uploaded over HTTP and their thumbnails (`api::mcap`), the background
+//!   diagnostics of `/v1/stats` (`api::diagnostics`), the dashboard and its read routes
+//!   (`api::ui`).
 //! - [`bench_index`]: `urvc bench agreement`, the hnsw engine against exact.
 //! - [`bench_scale`]: `urvc bench scale`, a corpus streamed through the write path.
 //! - [`bench_serve`]: `urvc bench serve`, a bounded loopback load generator.
