@@ -4,7 +4,8 @@
 //!
 //! Every key has one environment variable, `URVC_` + the key in upper case (keys are unique
 //! across sections): `URVC_LISTEN`, `URVC_DATA_DIR`, `URVC_MAX_BODY_BYTES`, `URVC_TOKEN`,
-//! `URVC_KEEP_VERSIONS`, `URVC_ENGINE`, `URVC_TAU`, `URVC_RHO`, `URVC_TOP_M` (`none` for
+//! `URVC_KEEP_VERSIONS`, `URVC_AUTH_READ`, `URVC_MAX_QUEUED_WRITES`, `URVC_CORS_ORIGINS`
+//! (comma-separated), `URVC_ENGINE`, `URVC_TAU`, `URVC_RHO`, `URVC_TOP_M` (`none` for
 //! uncapped), `URVC_HORIZON`, `URVC_POSITIVE_FRAC`, `URVC_THREADS`.
 
 use std::path::{Path, PathBuf};
@@ -56,6 +57,12 @@ pub struct ServerConfig {
     pub token: Option<String>,
     /// Past corpus versions kept in memory for `GET …/labels?version=`.
     pub keep_versions: usize,
+    /// Reads (every GET but `/healthz`) need the token too; needs `token`.
+    pub auth_read: bool,
+    /// Writes admitted at once (reading, queued or being applied); past it 503 + Retry-After.
+    pub max_queued_writes: usize,
+    /// Origins that browsers may call the API from; empty sends no CORS headers at all.
+    pub cors_origins: Vec<String>,
 }
 
 impl Default for ServerConfig {
@@ -68,6 +75,9 @@ impl Default for ServerConfig {
             max_body_bytes: 64 << 20,
             token: None,
             keep_versions: 16,
+            auth_read: false,
+            max_queued_writes: 64,
+            cors_origins: Vec::new(),
         }
     }
 }
@@ -211,6 +221,20 @@ impl Config {
         if let Some(v) = env("URVC_KEEP_VERSIONS") {
             s.keep_versions = parse("URVC_KEEP_VERSIONS", &v)?;
         }
+        if let Some(v) = env("URVC_AUTH_READ") {
+            s.auth_read = parse("URVC_AUTH_READ", &v)?;
+        }
+        if let Some(v) = env("URVC_MAX_QUEUED_WRITES") {
+            s.max_queued_writes = parse("URVC_MAX_QUEUED_WRITES", &v)?;
+        }
+        if let Some(v) = env("URVC_CORS_ORIGINS") {
+            s.cors_origins = v
+                .split(',')
+                .map(str::trim)
+                .filter(|o| !o.is_empty())
+                .map(String::from)
+                .collect();
+        }
         if let Some(v) = env("URVC_ENGINE") {
             e.kind = v;
         }
@@ -295,6 +319,32 @@ impl Config {
                 "server.max_body_bytes is {}; at least 1024 is needed for any episode",
                 self.server.max_body_bytes
             )));
+        }
+        self.check_server()
+    }
+
+    /// The `[server]` keys of issue 7 (auth, admission, CORS).
+    fn check_server(&self) -> Result<(), ConfigError> {
+        let s = &self.server;
+        if s.auth_read && s.token.is_none() {
+            return Err(ConfigError::Invalid(
+                "server.auth_read = true needs a token (URVC_TOKEN or server.token): reads cannot require a token that does not exist".into(),
+            ));
+        }
+        if s.max_queued_writes == 0 {
+            return Err(ConfigError::Invalid(
+                "server.max_queued_writes is 0; at least 1 is needed to accept any write".into(),
+            ));
+        }
+        for o in &s.cors_origins {
+            let ok = (o.starts_with("http://") || o.starts_with("https://"))
+                && axum::http::HeaderValue::from_str(o).is_ok()
+                && !o.ends_with('/');
+            if !ok && o != "*" {
+                return Err(ConfigError::Invalid(format!(
+                    "server.cors_origins holds {o:?}; expected an origin like \"https://lab.example:8080\" (scheme and host, no path or trailing slash) or \"*\""
+                )));
+            }
         }
         Ok(())
     }

@@ -1,16 +1,22 @@
 //! The HTTP service of SPEC §5: thin axum handlers over [`crate::corpus`].
 //!
 //! - [`error`]: the JSON error body every refusal uses.
-//! - [`routes`]: the handlers, auth and ETags.
+//! - [`routes`]: the handlers and ETags.
+//! - [`auth`]: the bearer-token checks of writes (and of reads with `server.auth_read`).
+//! - [`limits`]: the cap on writes in progress (503 + Retry-After) and opt-in CORS.
+//! - [`openapi`]: the OpenAPI document served at `/v1/openapi.json`.
 //! - [`metrics`]: the Prometheus text of `/metrics`.
 //! - [`client`]: a small HTTP client for the demo and the load generator.
 //!
 //! [`serve`] wires it together: open the store, rebuild the derived state, listen, and on
 //! SIGINT/SIGTERM stop accepting, let in-flight requests finish, drain the writer, exit.
 
+pub mod auth;
 pub mod client;
 pub mod error;
+pub mod limits;
 pub mod metrics;
+pub mod openapi;
 pub mod routes;
 
 use std::future::Future;
@@ -48,6 +54,12 @@ pub struct AppState {
     pub max_body_bytes: usize,
     pub history: Mutex<HistoryReader>,
     pub started: Instant,
+    /// `server.auth_read`: reads need the token too.
+    pub auth_read: bool,
+    /// The write slots of `server.max_queued_writes`.
+    pub writes: limits::WriteAdmission,
+    /// `server.cors_origins`.
+    pub cors_origins: Vec<String>,
 }
 
 /// Runs the service until SIGINT or SIGTERM, on a runtime of its own (the binary's entry).
@@ -141,6 +153,9 @@ pub async fn serve(
         max_body_bytes: config.server.max_body_bytes,
         history: Mutex::new(history),
         started: Instant::now(),
+        auth_read: config.server.auth_read,
+        writes: limits::WriteAdmission::new(config.server.max_queued_writes),
+        cors_origins: config.server.cors_origins.clone(),
     });
     let app = routes::router(Arc::clone(&state), config.server.max_body_bytes);
     let listener = tokio::net::TcpListener::bind(&config.server.listen)

@@ -18,7 +18,7 @@ use super::AppState;
 use crate::corpus::{PastVersion, Snapshot};
 use crate::model::{parse_episode, InputError, InputErrorKind};
 
-type Shared = State<Arc<AppState>>;
+pub(super) type Shared = State<Arc<AppState>>;
 
 /// The service's routes, with the body limit, write auth and error counting.
 pub fn router(state: Arc<AppState>, max_body_bytes: usize) -> Router {
@@ -27,11 +27,15 @@ pub fn router(state: Arc<AppState>, max_body_bytes: usize) -> Router {
         .route("/v1/episodes/{id}", axum::routing::delete(delete_episode))
         .route_layer(middleware::from_fn_with_state(
             Arc::clone(&state),
+            super::limits::admit_write,
+        ))
+        .route_layer(middleware::from_fn_with_state(
+            Arc::clone(&state),
             reject_oversize,
         ))
         .route_layer(middleware::from_fn_with_state(
             Arc::clone(&state),
-            require_token,
+            super::auth::require_write_token,
         ));
     let reads = Router::new()
         .route("/", get(dashboard))
@@ -41,8 +45,14 @@ pub fn router(state: Arc<AppState>, max_body_bytes: usize) -> Router {
         .route("/v1/episodes/{id}", get(get_episode))
         .route("/v1/episodes/{id}/labels", get(get_labels))
         .route("/v1/stats", get(get_stats))
-        .route("/v1/stats/history", get(get_stats_history));
-    writes
+        .route("/v1/stats/history", get(get_stats_history))
+        .route("/v1/openapi.json", get(super::openapi::document))
+        .route_layer(middleware::from_fn_with_state(
+            Arc::clone(&state),
+            super::auth::require_read_token,
+        ));
+    let cors = state.cors_origins.clone();
+    let app = writes
         .merge(reads)
         .fallback(|| async {
             ApiError::new(
@@ -56,7 +66,8 @@ pub fn router(state: Arc<AppState>, max_body_bytes: usize) -> Router {
             count_errors,
         ))
         .layer(DefaultBodyLimit::max(max_body_bytes))
-        .with_state(state)
+        .with_state(state);
+    super::limits::with_cors(app, &cors)
 }
 
 /// Counts every error response by its code, for `/metrics`.
@@ -66,41 +77,6 @@ async fn count_errors(State(s): Shared, req: Request, next: Next) -> Response {
         s.corpus.telemetry().error(code);
     }
     r
-}
-
-/// Compares in time independent of where the inputs differ (their lengths may show).
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    if a.len() != b.len() {
-        return false;
-    }
-    let diff = a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y));
-    std::hint::black_box(diff) == 0
-}
-
-/// Writes need `Authorization: Bearer <token>` when a token is configured. Runs before the
-/// body is read, so an unauthenticated upload is refused without being buffered.
-async fn require_token(State(s): Shared, req: Request, next: Next) -> Response {
-    if let Some(token) = &s.token {
-        let given = req
-            .headers()
-            .get(header::AUTHORIZATION)
-            .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Bearer "));
-        let err = match given {
-            None => Some("this write needs `Authorization: Bearer <token>` (the token the service was started with, e.g. URVC_TOKEN)"),
-            Some(g) if !constant_time_eq(g.trim().as_bytes(), token.as_bytes()) => {
-                Some("the bearer token is wrong")
-            }
-            Some(_) => None,
-        };
-        if let Some(m) = err {
-            let mut r = ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", m).into_response();
-            r.headers_mut()
-                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
-            return r;
-        }
-    }
-    next.run(req).await
 }
 
 fn too_large(limit: usize) -> ApiError {
