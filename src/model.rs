@@ -343,10 +343,13 @@ impl fmt::Display for InputError {
     }
 }
 
-/// Whether `id` is 1–128 characters of `[A-Za-z0-9._:-]` (SPEC §4).
+/// Whether `id` is 1–128 characters of `[A-Za-z0-9._:-]` (SPEC §4), and not only dots:
+/// `.` and `..` are path segments that HTTP clients resolve away (RFC 3986 §5.2.4), so such
+/// an episode could not be addressed as `/v1/episodes/{id}`.
 pub fn is_valid_id(id: &str) -> bool {
     !id.is_empty()
         && id.len() <= MAX_ID_LEN
+        && !id.bytes().all(|b| b == b'.')
         && id
             .bytes()
             .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b':' | b'-'))
@@ -391,7 +394,7 @@ pub fn validate(record: EpisodeRecord) -> Result<Episode, InputError> {
         return Err(with_ep(
             InputError::new(
                 InputErrorKind::BadId,
-                "must be 1–128 characters of A-Z a-z 0-9 . _ : -",
+                "must be 1–128 characters of A-Z a-z 0-9 . _ : -, not only dots",
             )
             .field("episode_id"),
         ));
@@ -603,7 +606,14 @@ fn decode_b64(
             InputError::new(InputErrorKind::BadEncoding, format!("is not base64: {e}"))
                 .field("embeddings_b64")
         })?;
-    let row_bytes = width * dim;
+    // A hostile `dim` must not overflow (in release a wrapped 0 would divide by zero).
+    let Some(row_bytes) = usize::checked_mul(width, dim) else {
+        return Err(InputError::new(
+            InputErrorKind::DimensionMismatch,
+            format!("is {dim}; a row of that many values cannot exist"),
+        )
+        .field("dim"));
+    };
     if bytes.len() % row_bytes != 0 {
         return Err(InputError::new(
             InputErrorKind::DimensionMismatch,
@@ -772,6 +782,18 @@ mod tests {
         assert!(!is_valid_id(".. /x"));
         assert!(!is_valid_id(&"x".repeat(129)));
         assert!(is_valid_id(&"x".repeat(128)));
+    }
+
+    #[test]
+    fn b64_with_a_dim_that_overflows_a_row_is_refused() {
+        // Found by tests/fuzz.rs: `2 * dim` overflowed (a divide by zero once wrapped).
+        for dim in [usize::MAX, usize::MAX / 2 + 1] {
+            let text = format!(
+                r#"{{"episode_id":"a","embeddings_b64":"AAA8","dtype":"f16","dim":{dim}}}"#
+            );
+            let e = parse_episode(&text).unwrap_err();
+            assert_eq!(e.field.as_deref(), Some("dim"), "{e}");
+        }
     }
 
     #[test]

@@ -167,7 +167,31 @@ pub fn episode_from_mcap_with_progress(
 }
 
 /// The same over a recording already in memory; `name` is used in error messages.
+///
+/// The `mcap` crate can panic on some corrupt files (an unchecked subtraction in its linear
+/// reader, found by tests/fuzz.rs): such a panic is caught and answered as a corrupt file,
+/// so a hostile upload cannot take a request worker (or `urvc embed`) down with it.
 pub fn episode_from_mcap_bytes(
+    buf: &[u8],
+    name: &str,
+    opts: &McapOptions,
+    encoder: Option<&Encoder>,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<EpisodeRecord, IngestError> {
+    // Unwind safety: on a panic the partial result is dropped and nothing shared was being
+    // mutated by the reader; the encoder's session is behind its own lock.
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        read_episode(buf, name, opts, encoder, progress)
+    }))
+    .unwrap_or_else(|_| {
+        Err(IngestError::Corrupt {
+            name: name.to_string(),
+            reason: "the MCAP reader failed on malformed records".into(),
+        })
+    })
+}
+
+fn read_episode(
     buf: &[u8],
     name: &str,
     opts: &McapOptions,
