@@ -673,3 +673,26 @@ fn ids_with_path_tricks_are_refused() {
     }
     assert_unchanged(&server, &before, "path tricks");
 }
+
+#[test]
+fn an_unusable_data_dir_is_a_clear_startup_error() {
+    // A data directory under a regular file cannot be created, even by root (which chmod
+    // would not stop): the service must say so and exit, not listen without storage.
+    let dir = tempdir();
+    let file = dir.path().join("not-a-dir");
+    std::fs::write(&file, b"x").expect("file");
+    let data = file.join("data");
+    let out = Command::new(BIN)
+        .args(["serve", "--listen", "127.0.0.1:0", "--data-dir"])
+        .arg(&data)
+        .env("RUST_LOG", "error")
+        .stdin(Stdio::null())
+        .output()
+        .expect("run urvc serve");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("opening the store") && err.contains(&*data.to_string_lossy()),
+        "{err}"
+    );
+}
