@@ -43,13 +43,24 @@ type Shared = State<Arc<AppState>>;
 
 /// The routes of this module: the upload (a write: token required) and the thumbnails.
 pub fn routes(state: Arc<AppState>) -> Router<Arc<AppState>> {
+    // The upload is a write like the others (token, then a write slot), but has its own body
+    // limit (`mcap.max_recording_bytes`), so not the JSON routes' oversize check.
     let writes = Router::new()
         .route("/v1/episodes/{id}/mcap", post(post_mcap))
         .route_layer(middleware::from_fn_with_state(
-            state,
-            super::routes::require_token,
+            Arc::clone(&state),
+            super::limits::admit_write,
+        ))
+        .route_layer(middleware::from_fn_with_state(
+            Arc::clone(&state),
+            super::auth::require_write_token,
         ));
-    let reads = Router::new().route("/v1/episodes/{id}/frames/{k}/thumbnail", get(get_thumbnail));
+    let reads = Router::new()
+        .route("/v1/episodes/{id}/frames/{k}/thumbnail", get(get_thumbnail))
+        .route_layer(middleware::from_fn_with_state(
+            state,
+            super::auth::require_read_token,
+        ));
     writes.merge(reads)
 }
 

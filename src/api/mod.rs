@@ -1,7 +1,10 @@
 //! The HTTP service of SPEC §5: thin axum handlers over [`crate::corpus`].
 //!
 //! - [`error`]: the JSON error body every refusal uses.
-//! - [`routes`]: the handlers, auth and ETags.
+//! - [`routes`]: the handlers and ETags.
+//! - [`auth`]: the bearer-token checks of writes (and of reads with `server.auth_read`).
+//! - [`limits`]: the cap on writes in progress (503 + Retry-After) and opt-in CORS.
+//! - [`openapi`]: the OpenAPI document served at `/v1/openapi.json`.
 //! - [`metrics`]: the Prometheus text of `/metrics`.
 //! - [`mcap`]: recordings in (`POST /v1/episodes/{id}/mcap`) and frame thumbnails.
 //! - [`diagnostics`]: the informativeness diagnostics of `/v1/stats`, computed in the background.
@@ -11,11 +14,14 @@
 //! [`serve`] wires it together: open the store, rebuild the derived state, listen, and on
 //! SIGINT/SIGTERM stop accepting, let in-flight requests finish, drain the writer, exit.
 
+pub mod auth;
 pub mod client;
 pub mod diagnostics;
 pub mod error;
+pub mod limits;
 pub mod mcap;
 pub mod metrics;
+pub mod openapi;
 pub mod routes;
 pub mod ui;
 
@@ -65,6 +71,12 @@ pub struct AppState {
     pub data_dir: std::path::PathBuf,
     /// The matching engine, as configured (shown by the dashboard).
     pub engine: String,
+    /// `server.auth_read`: reads need the token too.
+    pub auth_read: bool,
+    /// The write slots of `server.max_queued_writes`.
+    pub writes: limits::WriteAdmission,
+    /// `server.cors_origins`.
+    pub cors_origins: Vec<String>,
 }
 
 /// Runs the service until SIGINT or SIGTERM, on a runtime of its own (the binary's entry).
@@ -189,6 +201,9 @@ pub async fn serve(
         )?,
         data_dir: config.server.data_dir.clone(),
         engine: config.engine.kind.clone(),
+        auth_read: config.server.auth_read,
+        writes: limits::WriteAdmission::new(config.server.max_queued_writes),
+        cors_origins: config.server.cors_origins.clone(),
     });
     mcap::spawn_sweeper(&state);
     let app = routes::router(Arc::clone(&state), config.server.max_body_bytes);
