@@ -19,6 +19,11 @@ use std::process::Command;
 
 use serde_json::Value;
 use service_support::*;
+
+/// The background diagnostics of `/v1/stats` finish at a moment of their own and change the
+/// stats' ETag when they do; these tests poll for 304s and compare figures, so they run
+/// without them (tests/service_diagnostics.rs covers them).
+const NO_DIAGNOSTICS: &[(&str, &str)] = &[("URVC_DIAGNOSTICS", "false")];
 use urvc::model::{validate, Episode, EpisodeRecord, Labels};
 use urvc::synth::{generate, SynthConfig};
 
@@ -94,7 +99,7 @@ fn brute_force_representatives(
 fn frame_matches_follow_the_exact_definition_and_explain_the_served_label() {
     let tmp = tempdir();
     for args in [&[][..], &["--top-m", "3", "--rho", "0.5"][..]] {
-        let server = Server::start(tmp.path(), &[], args);
+        let server = Server::start(tmp.path(), NO_DIAGNOSTICS, args);
         let all = corpus(4);
         if server.list().is_empty() {
             seed(&server, &all);
@@ -221,7 +226,7 @@ fn get_with_etag(server: &Server, path: &str, etag: Option<&str>) -> (u16, Optio
 #[test]
 fn episode_summaries_equal_the_labels_and_polls_get_304_until_a_change() {
     let tmp = tempdir();
-    let server = Server::start(tmp.path(), &[], &[]);
+    let server = Server::start(tmp.path(), NO_DIAGNOSTICS, &[]);
     let all = corpus(9);
     seed(&server, &all[..12]);
     let (s, v) = server.get("/v1/ui/episodes?task=fold");
@@ -325,7 +330,7 @@ fn dashboard_in_headless_chromium_shows_the_stats_and_a_frames_matches() {
         );
     }
     let tmp = tempdir();
-    let server = Server::start(tmp.path(), &[], &[]);
+    let server = Server::start(tmp.path(), NO_DIAGNOSTICS, &[]);
     let all = corpus(21);
     seed(&server, &all);
     let shot = tmp.path().join("dashboard.png");
