@@ -22,7 +22,7 @@ use rusqlite::{params, Connection, OpenFlags, OptionalExtension};
 use super::{ExportCorpus, ExportEpisode, ExportError, ExportTask};
 use crate::correct::{correct_task, RunOptions};
 use crate::model::{Episode, Params};
-use crate::store::content_hash;
+use crate::store::{decode_episode, Row, EPISODE_COLUMNS};
 
 fn store_err(dir: &Path, message: impl std::fmt::Display) -> ExportError {
     ExportError::Store {
@@ -35,22 +35,6 @@ fn store_err(dir: &Path, message: impl std::fmt::Display) -> ExportError {
 pub struct StoreAtRest {
     dir: PathBuf,
     conn: Connection,
-}
-
-/// One episode row, before its vectors are read.
-struct Row {
-    seq: i64,
-    id: String,
-    task: String,
-    dim: usize,
-    frames: usize,
-    num_frames: u64,
-    frame_index: Vec<u8>,
-    progress_true: Option<Vec<u8>>,
-    meta: Option<String>,
-    hash: String,
-    segment: u32,
-    offset: u64,
 }
 
 impl StoreAtRest {
@@ -109,31 +93,14 @@ impl StoreAtRest {
         }
         let rows: Vec<Row> = {
             let mut stmt = tx
-                .prepare(
-                    "SELECT seq, episode_id, task, dim, frames, num_frames, frame_index,
-                            progress_true, meta, content_hash, segment, byte_offset
-                     FROM episodes
+                .prepare(&format!(
+                    "SELECT {EPISODE_COLUMNS} FROM episodes
                      WHERE version_added <= ?1 AND (version_deleted IS NULL OR version_deleted > ?1)
-                     ORDER BY seq",
-                )
+                     ORDER BY seq"
+                ))
                 .map_err(err)?;
             let it = stmt
-                .query_map(params![v as i64], |r| {
-                    Ok(Row {
-                        seq: r.get(0)?,
-                        id: r.get(1)?,
-                        task: r.get(2)?,
-                        dim: r.get::<_, i64>(3)? as usize,
-                        frames: r.get::<_, i64>(4)? as usize,
-                        num_frames: r.get::<_, i64>(5)? as u64,
-                        frame_index: r.get(6)?,
-                        progress_true: r.get(7)?,
-                        meta: r.get(8)?,
-                        hash: r.get(9)?,
-                        segment: r.get(10)?,
-                        offset: r.get::<_, i64>(11)? as u64,
-                    })
-                })
+                .query_map(params![v as i64], Row::from_sql)
                 .map_err(err)?;
             it.collect::<Result<_, _>>().map_err(err)?
         };
@@ -245,43 +212,10 @@ impl StoreAtRest {
                 )
             }
         };
-        let mut bytes = vec![0u8; row.frames * row.dim * 4];
+        let mut bytes = vec![0u8; row.vector_bytes()];
         file.read_exact_at(&mut bytes, row.offset)
             .map_err(|e| bad(&format!("reading its vectors: {e}")))?;
-        let embeddings: Vec<f32> = bytes
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
-        if row.frame_index.len() != row.frames * 8 {
-            return Err(bad("frame_index has the wrong length"));
-        }
-        let frame_index: Vec<u64> = row
-            .frame_index
-            .chunks_exact(8)
-            .map(|c| u64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
-            .collect();
-        let progress_true = row.progress_true.as_ref().map(|b| {
-            b.chunks_exact(8)
-                .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
-                .collect::<Vec<f64>>()
-        });
-        let meta = match &row.meta {
-            None => None,
-            Some(m) => Some(serde_json::from_str(m).map_err(|_| bad("meta is not JSON"))?),
-        };
-        let episode = Episode {
-            id: row.id.clone(),
-            task: row.task.clone(),
-            dim: row.dim,
-            embeddings,
-            frame_index,
-            num_frames: row.num_frames,
-            progress_true,
-            meta,
-        };
-        if format!("{:016x}", content_hash(&episode)) != row.hash {
-            return Err(bad("content does not match its hash"));
-        }
+        let episode = decode_episode(&row, &bytes).map_err(bad)?;
         Ok(episode)
     }
 }

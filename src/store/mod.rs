@@ -169,21 +169,96 @@ fn now_ms() -> i64 {
         .map_or(0, |d| d.as_millis() as i64)
 }
 
-/// A row as read back, before its vectors are attached.
-struct Row {
-    seq: u64,
-    id: String,
-    task: String,
-    dim: usize,
-    frames: usize,
-    num_frames: u64,
-    frame_index: Vec<u8>,
-    progress_true: Option<Vec<u8>>,
-    meta: Option<String>,
-    hash: String,
-    segment: u32,
-    offset: u64,
-    version_added: u64,
+/// An episode row as read back, before its vectors are attached. The store and the export
+/// (which reads a data directory at rest) read rows the same way: [`EPISODE_COLUMNS`],
+/// [`Row::from_sql`], [`decode_episode`].
+pub(crate) struct Row {
+    pub(crate) seq: u64,
+    pub(crate) id: String,
+    pub(crate) task: String,
+    pub(crate) dim: usize,
+    pub(crate) frames: usize,
+    pub(crate) num_frames: u64,
+    pub(crate) frame_index: Vec<u8>,
+    pub(crate) progress_true: Option<Vec<u8>>,
+    pub(crate) meta: Option<String>,
+    pub(crate) hash: String,
+    pub(crate) segment: u32,
+    pub(crate) offset: u64,
+    pub(crate) version_added: u64,
+}
+
+/// The columns [`Row::from_sql`] reads, in its order.
+pub(crate) const EPISODE_COLUMNS: &str = "seq, episode_id, task, dim, frames, num_frames, \
+     frame_index, progress_true, meta, content_hash, segment, byte_offset, version_added";
+
+impl Row {
+    /// A row selected with [`EPISODE_COLUMNS`].
+    pub(crate) fn from_sql(r: &rusqlite::Row<'_>) -> rusqlite::Result<Row> {
+        Ok(Row {
+            seq: r.get::<_, i64>(0)? as u64,
+            id: r.get(1)?,
+            task: r.get(2)?,
+            dim: r.get::<_, i64>(3)? as usize,
+            frames: r.get::<_, i64>(4)? as usize,
+            num_frames: r.get::<_, i64>(5)? as u64,
+            frame_index: r.get(6)?,
+            progress_true: r.get(7)?,
+            meta: r.get(8)?,
+            hash: r.get(9)?,
+            segment: r.get(10)?,
+            offset: r.get::<_, i64>(11)? as u64,
+            version_added: r.get::<_, i64>(12)? as u64,
+        })
+    }
+
+    /// Bytes of its vectors in its segment.
+    pub(crate) fn vector_bytes(&self) -> usize {
+        self.frames * self.dim * 4
+    }
+}
+
+/// The episode a row and its vector bytes describe, checked against its content hash; the
+/// error says what is wrong with it.
+pub(crate) fn decode_episode(row: &Row, vectors: &[u8]) -> Result<Episode, &'static str> {
+    if vectors.len() != row.vector_bytes() {
+        return Err("vectors lie past the end of their segment");
+    }
+    let embeddings: Vec<f32> = vectors
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    if row.frame_index.len() != row.frames * 8 {
+        return Err("frame_index has the wrong length");
+    }
+    let frame_index: Vec<u64> = row
+        .frame_index
+        .chunks_exact(8)
+        .map(|c| u64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
+        .collect();
+    let progress_true = row.progress_true.as_ref().map(|b| {
+        b.chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
+            .collect::<Vec<f64>>()
+    });
+    let meta = match &row.meta {
+        None => None,
+        Some(m) => Some(serde_json::from_str(m).map_err(|_| "meta is not JSON")?),
+    };
+    let episode = Episode {
+        id: row.id.clone(),
+        task: row.task.clone(),
+        dim: row.dim,
+        embeddings,
+        frame_index,
+        num_frames: row.num_frames,
+        progress_true,
+        meta,
+    };
+    if format!("{:016x}", content_hash(&episode)) != row.hash {
+        return Err("content does not match its hash");
+    }
+    Ok(episode)
 }
 
 impl Store {
@@ -218,28 +293,10 @@ impl Store {
             })
             .map(|v| v as u64)?;
         let rows: Vec<Row> = {
-            let mut stmt = conn.prepare(
-                "SELECT seq, episode_id, task, dim, frames, num_frames, frame_index, progress_true,
-                        meta, content_hash, segment, byte_offset, version_added
-                 FROM episodes WHERE state = 'live' ORDER BY seq",
-            )?;
-            let it = stmt.query_map([], |r| {
-                Ok(Row {
-                    seq: r.get::<_, i64>(0)? as u64,
-                    id: r.get(1)?,
-                    task: r.get(2)?,
-                    dim: r.get::<_, i64>(3)? as usize,
-                    frames: r.get::<_, i64>(4)? as usize,
-                    num_frames: r.get::<_, i64>(5)? as u64,
-                    frame_index: r.get(6)?,
-                    progress_true: r.get(7)?,
-                    meta: r.get(8)?,
-                    hash: r.get(9)?,
-                    segment: r.get(10)?,
-                    offset: r.get::<_, i64>(11)? as u64,
-                    version_added: r.get::<_, i64>(12)? as u64,
-                })
-            })?;
+            let mut stmt = conn.prepare(&format!(
+                "SELECT {EPISODE_COLUMNS} FROM episodes WHERE state = 'live' ORDER BY seq"
+            ))?;
+            let it = stmt.query_map([], Row::from_sql)?;
             it.collect::<Result<_, _>>()?
         };
         let mut maps: HashMap<u32, memmap2::Mmap> = HashMap::new();
@@ -366,46 +423,12 @@ impl Store {
 fn row_to_episode(row: Row, map: &[u8]) -> Result<StoredEpisode, StoreError> {
     let bad =
         |what: &str| StoreError::Corrupt(format!("episode {:?} (seq {}): {what}", row.id, row.seq));
-    let nbytes = row.frames * row.dim * 4;
     let start = row.offset as usize;
     let bytes = map
-        .get(start..start + nbytes)
+        .get(start..start + row.vector_bytes())
         .ok_or_else(|| bad("vectors lie past the end of their segment"))?;
-    let embeddings: Vec<f32> = bytes
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect();
-    if row.frame_index.len() != row.frames * 8 {
-        return Err(bad("frame_index has the wrong length"));
-    }
-    let frame_index: Vec<u64> = row
-        .frame_index
-        .chunks_exact(8)
-        .map(|c| u64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
-        .collect();
-    let progress_true = row.progress_true.map(|b| {
-        b.chunks_exact(8)
-            .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
-            .collect::<Vec<f64>>()
-    });
-    let meta = match row.meta {
-        None => None,
-        Some(m) => Some(serde_json::from_str(&m).map_err(|_| bad("meta is not JSON"))?),
-    };
-    let episode = Episode {
-        id: row.id.clone(),
-        task: row.task.clone(),
-        dim: row.dim,
-        embeddings,
-        frame_index,
-        num_frames: row.num_frames,
-        progress_true,
-        meta,
-    };
+    let episode = decode_episode(&row, bytes).map_err(bad)?;
     let hash = content_hash(&episode);
-    if format!("{hash:016x}") != row.hash {
-        return Err(bad("content does not match its hash"));
-    }
     Ok(StoredEpisode {
         seq: row.seq,
         version_added: row.version_added,
