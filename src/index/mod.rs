@@ -180,8 +180,6 @@ pub struct TaskIndex {
     /// Indexed by slot: whether the episode's points are live.
     live: Vec<bool>,
     live_count: usize,
-    /// Bands rebuilt since start (reported in stats and logs).
-    pub rebuilds: u64,
 }
 
 impl TaskIndex {
@@ -198,7 +196,6 @@ impl TaskIndex {
             bands,
             live: Vec::new(),
             live_count: 0,
-            rebuilds: 0,
         }
     }
 
@@ -219,24 +216,9 @@ impl TaskIndex {
         index
     }
 
-    /// The parameters the index was built with.
-    pub fn params(&self) -> &IndexParams {
-        &self.params
-    }
-
-    /// The projection the graphs are built on.
-    pub fn projection(&self) -> &Projection {
-        &self.proj
-    }
-
     /// Live episodes indexed.
     pub fn live_episodes(&self) -> usize {
         self.live_count
-    }
-
-    /// Points in all graphs, dead ones included.
-    pub fn points(&self) -> usize {
-        self.bands.iter().map(|b| b.frames.len()).sum()
     }
 
     fn band_of(&self, g: f64) -> usize {
@@ -344,7 +326,6 @@ impl TaskIndex {
             "band graph rebuilt without deleted episodes"
         );
         self.bands[b] = fresh;
-        self.rebuilds += 1;
     }
 
     /// The live indexed episodes nominated as holding representatives of `view`'s frames,

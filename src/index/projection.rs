@@ -101,11 +101,6 @@ impl Projection {
         let dst = MatMut::from_column_major_slice_mut(out, p, n);
         matmul(dst, Accum::Replace, b, x.transpose(), 1.0, Par::Seq);
     }
-
-    /// Whether this projection can take vectors of `dim` components.
-    pub fn fits(&self, dim: usize) -> bool {
-        self.in_dim == dim && (self.is_identity() || self.basis.len() == self.out_dim * self.in_dim)
-    }
 }
 
 #[cfg(test)]
