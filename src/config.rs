@@ -567,4 +567,47 @@ mod tests {
         .unwrap_err();
         assert!(err.to_string().contains("URVC_TAU"), "{err}");
     }
+
+    #[test]
+    fn unknown_engine_and_bad_index_keys_are_refused_by_name() {
+        let err = Config::load(
+            None,
+            |k| (k == "URVC_ENGINE").then(|| "faiss".to_string()),
+            &Overrides::default(),
+        )
+        .unwrap_err();
+        assert!(
+            err.to_string().contains("engine.kind is \"faiss\""),
+            "{err}"
+        );
+        let dir = std::env::temp_dir().join(format!("urvc-config-index-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("urvc.toml");
+        for (body, key) in [
+            (
+                "[engine.index]\nband_width = 0.0\n",
+                "engine.index.band_width",
+            ),
+            ("[engine.index]\nlinks = 300\n", "engine.index.links"),
+            (
+                "[engine.index]\nquery_stride = 0\n",
+                "engine.index.query_stride",
+            ),
+        ] {
+            std::fs::write(&file, body).unwrap();
+            let err = Config::load(Some(&file), |_| None, &Overrides::default()).unwrap_err();
+            assert!(err.to_string().contains(key), "{body}: {err}");
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn hnsw_and_auto_get_the_default_cap() {
+        let mut e = EngineConfig::default();
+        assert_eq!(e.params().top_m, None);
+        e.kind = "auto".into();
+        assert_eq!(e.params().top_m, Some(crate::correct::DEFAULT_HNSW_TOP_M));
+        e.top_m = Some(5);
+        assert_eq!(e.params().top_m, Some(5));
+    }
 }

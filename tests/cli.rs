@@ -237,6 +237,13 @@ fn bad_input_exits_2_with_one_line_naming_the_culprit() {
     let out = urvc(&["correct", "-i", &good, "-o", "-", "--rho", "1.5"], None);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("rho"));
+    // `auto` switches as a service's corpus grows; a batch run is refused, naming it.
+    let out = urvc(
+        &["correct", "-i", &good, "-o", "-", "--engine", "auto"],
+        None,
+    );
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--engine auto"));
 }
 
 #[test]
