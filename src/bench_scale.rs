@@ -98,6 +98,7 @@ pub fn bench_scale(
         threads: cfg.threads,
         keep_versions: 2,
         engine: cfg.engine,
+        checkpoint_every: 0,
     };
     let (handle, writer, _) = corpus::start(opened, opts).map_err(|e| e.to_string())?;
     let rt = tokio::runtime::Builder::new_current_thread()

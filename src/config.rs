@@ -5,7 +5,8 @@
 //! Every key has one environment variable, `URVC_` + the key in upper case (keys are unique
 //! across sections): `URVC_LISTEN`, `URVC_DATA_DIR`, `URVC_MAX_BODY_BYTES`, `URVC_TOKEN`,
 //! `URVC_KEEP_VERSIONS`, `URVC_DIAGNOSTICS`, `URVC_AUTH_READ`, `URVC_MAX_QUEUED_WRITES`,
-//! `URVC_CORS_ORIGINS` (comma-separated), `URVC_ENGINE`, `URVC_AUTO_SWITCH_FRAMES`, `URVC_TAU`,
+//! `URVC_CORS_ORIGINS` (comma-separated), `URVC_ENGINE`, `URVC_AUTO_SWITCH_FRAMES`,
+//! `URVC_CHECKPOINT_EVERY`, `URVC_TAU`,
 //! `URVC_RHO`, `URVC_TOP_M` (`none` for uncapped), `URVC_HORIZON`, `URVC_POSITIVE_FRAC`,
 //! `URVC_THREADS`; for recordings `URVC_MAX_RECORDING_BYTES`, `URVC_TOPICS` (comma-separated),
 //! `URVC_FPS`, `URVC_THUMBNAIL_SIZE`, and of the `[encoder]` section `URVC_MODEL` (which creates
@@ -135,6 +136,10 @@ pub struct EngineConfig {
     pub auto_switch_frames: usize,
     /// The hnsw engine's graphs (`[engine.index]`).
     pub index: crate::index::IndexParams,
+    /// With hnsw/auto: checkpoint the graphs and match state every this many corpus
+    /// versions (and at a clean shutdown); 0: at a clean shutdown only. After a crash the
+    /// start loads the last checkpoint and adds what the store holds beyond it.
+    pub checkpoint_every: u64,
     pub tau: f64,
     pub rho: f64,
     /// Cap m; absent means uncapped.
@@ -153,6 +158,7 @@ impl Default for EngineConfig {
             kind: "exact".into(),
             auto_switch_frames: DEFAULT_AUTO_SWITCH_FRAMES,
             index: crate::index::IndexParams::default(),
+            checkpoint_every: DEFAULT_CHECKPOINT_EVERY,
             tau: p.tau,
             rho: p.rho,
             top_m: p.top_m,
@@ -162,6 +168,10 @@ impl Default for EngineConfig {
         }
     }
 }
+
+/// Versions between two checkpoints of the hnsw state: at 10^4 episodes a checkpoint
+/// writes a few GB, and a crash then replays at most this many episodes at start.
+pub const DEFAULT_CHECKPOINT_EVERY: u64 = 1000;
 
 /// Frames at which `auto` switches from exact to hnsw: where the exact engine's POST→labels
 /// p95 passes ~0.4 s (`urvc bench serve`, bench/RESULTS.md: 396 ms at 10^5 frames).
@@ -322,6 +332,9 @@ impl Config {
         }
         if let Some(v) = env("URVC_AUTO_SWITCH_FRAMES") {
             e.auto_switch_frames = parse("URVC_AUTO_SWITCH_FRAMES", &v)?;
+        }
+        if let Some(v) = env("URVC_CHECKPOINT_EVERY") {
+            e.checkpoint_every = parse("URVC_CHECKPOINT_EVERY", &v)?;
         }
         if let Some(v) = env("URVC_TAU") {
             e.tau = parse("URVC_TAU", &v)?;

@@ -474,8 +474,11 @@ impl std::fmt::Display for BadInput {
 impl std::error::Error for BadInput {}
 
 fn main() -> ExitCode {
+    // Colours only on a terminal: a log redirected to a file (systemd, docker, a rig's
+    // supervisor) stays plain text that grep finds `key=value` in.
     tracing_subscriber::fmt()
         .with_writer(io::stderr)
+        .with_ansi(io::IsTerminal::is_terminal(&io::stderr()))
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
                 tracing_subscriber::EnvFilter::new("info,ort=warn,hnsw_rs=warn")

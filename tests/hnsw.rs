@@ -269,3 +269,173 @@ fn auto_switches_at_the_configured_size() {
         "the switch is logged"
     );
 }
+
+fn index_stats(server: &Server) -> serde_json::Value {
+    let (s, v) = server.get("/v1/stats?task=default");
+    assert_eq!(s, 200, "{v}");
+    let stats = if v.is_array() { v[0].clone() } else { v };
+    stats["index"].clone()
+}
+
+/// The log written since `from` bytes.
+fn log_since(server: &Server, from: usize) -> String {
+    server.log().get(from..).unwrap_or_default().to_string()
+}
+
+/// The current checkpoint directory of a data directory.
+fn checkpoint_dir(data: &std::path::Path) -> std::path::PathBuf {
+    let name = std::fs::read_to_string(data.join("index/CURRENT")).expect("index/CURRENT");
+    data.join("index").join(name.trim())
+}
+
+fn same_labels(server: &Server, before: &[urvc::model::Labels], what: &str) {
+    for b in before {
+        let a = server.labels(&b.episode_id);
+        assert_eq!(a.corrected, b.corrected, "{what}: {}", b.episode_id);
+        assert_eq!(a.num_matches, b.num_matches, "{what}: {}", b.episode_id);
+        assert_eq!(a.advantage, b.advantage, "{what}: {}", b.episode_id);
+        assert_eq!(a.positive, b.positive, "{what}: {}", b.episode_id);
+    }
+}
+
+/// Persistence of the hnsw state: a clean shutdown checkpoints the graphs and the match
+/// state; the next start loads them (no graph rebuilt, no replay) and serves the same labels
+/// computed from them; damaged or missing graph files are rebuilt from the store with a log
+/// line; a damaged state file makes the start rebuild everything from the store; after a
+/// kill -9 the start loads the last checkpoint and adds the episodes acknowledged since.
+#[test]
+fn the_hnsw_state_survives_restarts_and_damaged_files_are_rebuilt() {
+    let tmp = tempdir();
+    let data = tmp.path().join("data");
+    let cfg = tmp.path().join("urvc.toml");
+    std::fs::write(&cfg, SERVE_CONFIG).expect("config");
+    let cfg_arg = cfg.to_string_lossy().to_string();
+    let env = [("RUST_LOG", "info,hnsw_rs=warn")];
+    let args = ["--config", cfg_arg.as_str()];
+    let all = serve_corpus();
+    let server = Server::start(tmp.path(), &env, &args);
+    for r in &all[..30] {
+        let (s, v) = server.post_one(r);
+        assert_eq!(s, 201, "{v}");
+    }
+    assert_eq!(engine_of(&server), "hnsw");
+    let ids: Vec<String> = all[..30].iter().map(|r| r.episode_id.clone()).collect();
+    let before: Vec<_> = ids.iter().map(|id| server.labels(id)).collect();
+    let built = index_stats(&server);
+    assert_eq!(built["bands_loaded"], 0, "{built}");
+    assert!(built["points"].as_u64().unwrap_or(0) > 0, "{built}");
+    assert!(server.terminate(), "clean shutdown");
+    assert!(checkpoint_dir(&data).join("manifest.json").is_file());
+
+    // 1. Loaded, not rebuilt; labels recomputed from the loaded state (the labels file a
+    // clean shutdown also leaves is removed, so it cannot be what is served).
+    std::fs::remove_file(data.join("labels-at-shutdown.json")).expect("saved labels");
+    let mark = server_log_len(tmp.path());
+    let server = Server::start(tmp.path(), &env, &args);
+    same_labels(&server, &before, "after a clean restart");
+    let loaded = index_stats(&server);
+    assert_eq!(loaded["bands_rebuilt"], 0, "{loaded}");
+    assert_eq!(loaded["bands_loaded"], built["bands"], "{loaded}");
+    assert_eq!(loaded["points"], built["points"], "{loaded}");
+    let log = log_since(&server, mark);
+    assert!(
+        log.contains("hnsw state loaded from the index checkpoint"),
+        "{log}"
+    );
+    assert!(!log.contains("switched from the exact engine"), "{log}");
+    // The loaded graphs keep nominating: a new episode is matched and labelled.
+    let (s, v) = server.post_one(&all[30]);
+    assert_eq!(s, 201, "{v}");
+    let fresh = server.labels(&all[30].episode_id);
+    assert!(fresh.num_matches.iter().any(|&n| n > 0), "{fresh:?}");
+    let before: Vec<_> = all[..31]
+        .iter()
+        .map(|r| server.labels(&r.episode_id))
+        .collect();
+    assert!(server.terminate(), "clean shutdown");
+
+    // 2. One graph file damaged, another missing: those bands are rebuilt from the store.
+    let dir = checkpoint_dir(&data);
+    let mut graphs: Vec<_> = std::fs::read_dir(&dir)
+        .expect("checkpoint dir")
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.to_string_lossy().ends_with(".hnsw.graph"))
+        .collect();
+    graphs.sort();
+    assert!(graphs.len() >= 2, "{graphs:?}");
+    let mut bytes = std::fs::read(&graphs[0]).expect("graph file");
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x5a;
+    std::fs::write(&graphs[0], &bytes).expect("damage");
+    let data_file = graphs[1]
+        .to_string_lossy()
+        .replace(".hnsw.graph", ".hnsw.data");
+    std::fs::remove_file(&data_file).expect("remove a data file");
+    std::fs::remove_file(data.join("labels-at-shutdown.json")).expect("saved labels");
+    let mark = server_log_len(tmp.path());
+    let server = Server::start(tmp.path(), &env, &args);
+    same_labels(&server, &before, "after damaged graph files");
+    let st = index_stats(&server);
+    assert_eq!(st["bands_rebuilt"], 2, "{st}");
+    let log = log_since(&server, mark);
+    assert!(log.contains("band graph not loadable"), "{log}");
+    let (s, v) = server.post_one(&all[31]);
+    assert_eq!(s, 201, "{v}");
+
+    // 3. Episodes acknowledged after the last checkpoint survive a kill -9: the start loads
+    // the checkpoint and adds them.
+    let (s, v) = server.post_one(&all[32]);
+    assert_eq!(s, 201, "{v}");
+    let (s, v) = server.delete(&all[0].episode_id);
+    assert_eq!(s, 200, "{v}");
+    let version = server.version();
+    server.kill9();
+    let mark = server_log_len(tmp.path());
+    let server = Server::start(tmp.path(), &env, &args);
+    assert_eq!(server.version(), version);
+    let log = log_since(&server, mark);
+    assert!(
+        log.contains("hnsw state loaded from the index checkpoint"),
+        "{log}"
+    );
+    assert!(log.contains("added_since=2"), "{log}");
+    assert!(log.contains("deleted_since=1"), "{log}");
+    let mut listed = server.list();
+    listed.sort();
+    let mut want: Vec<String> = all[1..33].iter().map(|r| r.episode_id.clone()).collect();
+    want.sort();
+    assert_eq!(listed, want);
+    for id in &want {
+        let l = server.labels(id);
+        assert!(l.num_matches.iter().any(|&n| n > 0), "{id}: {l:?}");
+    }
+    assert!(server.terminate(), "clean shutdown");
+
+    // 4. A damaged state file: the checkpoint is not used, everything is rebuilt from the
+    // store, with a log line, and the service still serves every episode.
+    let dir = checkpoint_dir(&data);
+    let state = std::fs::read_dir(&dir)
+        .expect("checkpoint dir")
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| p.extension().is_some_and(|x| x == "state"))
+        .expect("a state file");
+    let mut bytes = std::fs::read(&state).expect("state file");
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0xff;
+    std::fs::write(&state, &bytes).expect("damage");
+    std::fs::remove_file(data.join("labels-at-shutdown.json")).expect("saved labels");
+    let mark = server_log_len(tmp.path());
+    let server = Server::start(tmp.path(), &env, &args);
+    let log = log_since(&server, mark);
+    assert!(log.contains("index checkpoint not used"), "{log}");
+    assert!(log.contains("switched from the exact engine"), "{log}");
+    assert_eq!(server.list().len(), want.len());
+}
+
+fn server_log_len(dir: &std::path::Path) -> usize {
+    std::fs::read_to_string(dir.join("server.log"))
+        .map(|s| s.len())
+        .unwrap_or(0)
+}

@@ -140,6 +140,7 @@ pub async fn serve(
         threads: config.engine.threads(),
         keep_versions: config.server.keep_versions,
         engine: crate::corpus::EngineMode::from_config(&config.engine),
+        checkpoint_every: config.engine.checkpoint_every,
     };
     let (corpus, writer, startup) = tokio::task::spawn_blocking(move || {
         let opened = Store::open(&data_dir)?;

@@ -72,6 +72,9 @@ pub struct TaskStats {
     /// The engine that matched this task (`exact` or `hnsw`; the service reports it).
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub engine: Option<String>,
+    /// With the hnsw engine: the task's graphs (the service reports them).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub index: Option<crate::index::IndexStats>,
 }
 
 /// The key of a coverage threshold: two decimals at least (`0.90`), three when needed.
@@ -165,6 +168,7 @@ pub fn task_stats(
         params: *params,
         diagnostics: None,
         engine: None,
+        index: None,
     }
 }
 

@@ -25,6 +25,7 @@
 //! tombstones, filtered out of every result; a band whose dead share passes
 //! [`IndexParams::rebuild_dead_share`] is rebuilt from the live episodes.
 
+pub mod persist;
 pub mod projection;
 
 use std::collections::HashMap;
@@ -180,6 +181,27 @@ pub struct TaskIndex {
     /// Indexed by slot: whether the episode's points are live.
     live: Vec<bool>,
     live_count: usize,
+    /// Bands rebuilt (deletions, or a graph file that could not be loaded) since start.
+    rebuilds: usize,
+    /// Bands loaded from a checkpoint at start.
+    bands_loaded: usize,
+}
+
+/// What `/v1/stats` reports of a task's graphs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IndexStats {
+    /// Bands holding points.
+    pub bands: usize,
+    /// Points in the graphs, tombstones included.
+    pub points: usize,
+    /// Tombstones: points of deleted episodes not yet rebuilt away.
+    pub dead: usize,
+    pub live_episodes: usize,
+    /// Bands whose graph was loaded from the checkpoint at start (0 when built here).
+    pub bands_loaded: usize,
+    /// Bands rebuilt since start: after deletions, or from the store when a checkpointed
+    /// graph could not be loaded.
+    pub bands_rebuilt: usize,
 }
 
 impl TaskIndex {
@@ -196,6 +218,20 @@ impl TaskIndex {
             bands,
             live: Vec::new(),
             live_count: 0,
+            rebuilds: 0,
+            bands_loaded: 0,
+        }
+    }
+
+    /// The graphs' sizes, for the stats.
+    pub fn stats(&self) -> IndexStats {
+        IndexStats {
+            bands: self.bands.iter().filter(|b| !b.frames.is_empty()).count(),
+            points: self.bands.iter().map(|b| b.frames.len()).sum(),
+            dead: self.bands.iter().map(|b| b.dead).sum(),
+            live_episodes: self.live_count,
+            bands_loaded: self.bands_loaded,
+            bands_rebuilt: self.rebuilds,
         }
     }
 
@@ -326,6 +362,7 @@ impl TaskIndex {
             "band graph rebuilt without deleted episodes"
         );
         self.bands[b] = fresh;
+        self.rebuilds += 1;
     }
 
     /// The live indexed episodes nominated as holding representatives of `view`'s frames,

@@ -23,6 +23,8 @@ use std::time::Instant;
 
 use serde::Serialize;
 
+mod checkpoint;
+
 use crate::correct::advantage::{advantage, positive_labels};
 use crate::correct::exact::{match_pair, EpisodeView, MatchParams, PairMatches, PairScratch};
 use crate::correct::matches::Slot;
@@ -347,6 +349,9 @@ pub struct CorpusOptions {
     pub threads: usize,
     pub keep_versions: usize,
     pub engine: EngineMode,
+    /// With the hnsw engine: the writer checkpoints its state (graphs and match state) every
+    /// this many versions and at a clean shutdown; 0: at a clean shutdown only.
+    pub checkpoint_every: u64,
 }
 
 /// What start-up rebuilt.
@@ -376,13 +381,31 @@ pub fn start(
     let version = opened.version;
     let saved = load_saved_labels(&dir, version, &opts.params, &opened.episodes);
     let from_saved = saved.is_some();
+    let ckpt = checkpoint::load(&dir, &opts.params, &opts.engine, version, &opened.episodes);
     let mut writer = Writer::new(opened.store, opts, version, Arc::clone(&shared));
     let episodes = opened.episodes;
     let rebuild = move |writer: &mut Writer| -> Result<(), CorpusError> {
-        let mut touched = HashSet::new();
-        for stored in episodes {
-            touched.insert(stored.episode.task.clone());
-            writer.add(stored);
+        let touched: HashSet<String> = episodes.iter().map(|e| e.episode.task.clone()).collect();
+        match ckpt {
+            Some(ck) => {
+                let t = Instant::now();
+                let r = checkpoint::restore(writer, ck, episodes);
+                writer.checkpointed = r.corpus_version;
+                tracing::info!(
+                    checkpoint_version = r.corpus_version,
+                    bands_loaded = r.bands_loaded,
+                    bands_rebuilt = r.bands_rebuilt,
+                    added_since = r.added_since,
+                    deleted_since = r.deleted_since,
+                    secs = format!("{:.3}", t.elapsed().as_secs_f64()),
+                    "hnsw state loaded from the index checkpoint"
+                );
+            }
+            None => {
+                for stored in episodes {
+                    writer.add(stored);
+                }
+            }
         }
         writer.publish(&touched)
     };
@@ -685,8 +708,28 @@ struct Member {
     info: Arc<EpisodeInfo>,
 }
 
+impl Member {
+    /// A member whose labels are not computed yet (its frames are then marked dirty).
+    fn new(stored: StoredEpisode) -> Self {
+        let info = Arc::new(info_of(&stored));
+        let StoredEpisode { seq, episode, .. } = stored;
+        let n = episode.len();
+        let g = episode.time_labels();
+        Member {
+            corrected: g.clone(),
+            num_matches: vec![0; n],
+            advantage: vec![0.0; n],
+            best_kept: vec![f64::NEG_INFINITY; n],
+            episode,
+            g,
+            seq,
+            info,
+        }
+    }
+}
+
 /// A kept representative of a frame, as the labels read it.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, Serialize, serde::Deserialize)]
 struct Kept {
     sim: f64,
     /// Time label of the representative frame.
@@ -736,6 +779,44 @@ impl TaskState {
     fn view(&self, slot: Slot) -> Option<EpisodeView<'_>> {
         view_of(&self.members, slot)
     }
+
+    /// Drops episode `slot` from the match state: every frame it served loses that
+    /// representative (the others keep their order) and is marked dirty; its graph points
+    /// become tombstones. Returns its member, if it was still there.
+    fn forget(&mut self, slot: Slot) -> Option<Member> {
+        for (other, frames) in self.kept.iter_mut().enumerate() {
+            if other as Slot == slot {
+                continue;
+            }
+            for (k, list) in frames.iter_mut().enumerate() {
+                let before = list.len();
+                list.retain(|e| e.slot != slot);
+                if list.len() != before {
+                    self.dirty.entry(other as Slot).or_default().push(k as u32);
+                }
+            }
+        }
+        if let Some(frames) = self.kept.get_mut(slot as usize) {
+            *frames = Vec::new();
+        }
+        if let Some(index) = self.index.as_mut() {
+            // Tombstoned now; bands with enough dead points are rebuilt from the live ones.
+            let members = &self.members;
+            index.remove_episode(slot, &|s| {
+                if s == slot {
+                    None
+                } else {
+                    view_of(members, s)
+                }
+            });
+        }
+        let m = self.members.get_mut(slot as usize)?.take()?;
+        self.order.remove(&m.seq);
+        self.frames -= m.g.len();
+        self.dirty.remove(&slot);
+        self.dirty_episodes.remove(&slot);
+        Some(m)
+    }
 }
 
 fn view_of(members: &[Option<Member>], slot: Slot) -> Option<EpisodeView<'_>> {
@@ -764,6 +845,8 @@ struct Writer {
     infos: BTreeMap<u64, Arc<EpisodeInfo>>,
     shared: Arc<Shared>,
     scratch: Vec<PairScratch>,
+    /// The corpus version of the last index checkpoint written or loaded (0: none).
+    checkpointed: u64,
 }
 
 impl Writer {
@@ -779,6 +862,30 @@ impl Writer {
             infos: BTreeMap::new(),
             shared,
             scratch: Vec::new(),
+            checkpointed: 0,
+        }
+    }
+
+    /// Checkpoints the hnsw engine's state (nothing with the exact engine). A failure is
+    /// logged and costs only the next start's time: the checkpoint is derived data.
+    fn checkpoint(&mut self) {
+        let t = Instant::now();
+        match checkpoint::save(self) {
+            Ok(Some(dir)) => {
+                self.checkpointed = self.version;
+                tracing::info!(
+                    version = self.version,
+                    dir = %dir.display(),
+                    secs = format!("{:.3}", t.elapsed().as_secs_f64()),
+                    "index checkpoint written"
+                );
+            }
+            Ok(None) => self.checkpointed = self.version,
+            Err(e) => {
+                // Not retried at every write: the next attempt is a period later.
+                self.checkpointed = self.version;
+                tracing::warn!("index checkpoint not written: {e}");
+            }
         }
     }
 
@@ -817,6 +924,13 @@ impl Writer {
                     let _ = reply.send(r);
                 }
             }
+            let every = self.opts.checkpoint_every;
+            if every > 0 && self.version >= self.checkpointed + every {
+                self.checkpoint();
+            }
+        }
+        if self.version != self.checkpointed {
+            self.checkpoint();
         }
         let latest = self.latest();
         match save_labels(self.store.dir(), &latest, &self.opts.params) {
@@ -958,41 +1072,9 @@ impl Writer {
         self.version = version;
         self.by_id.remove(id);
         let ts = self.tasks.entry(task.clone()).or_default();
-        // Every frame the deleted episode served loses that representative (the others keep
-        // their order), and is relabelled.
-        for (other, frames) in ts.kept.iter_mut().enumerate() {
-            if other as Slot == slot {
-                continue;
-            }
-            for (k, list) in frames.iter_mut().enumerate() {
-                let before = list.len();
-                list.retain(|e| e.slot != slot);
-                if list.len() != before {
-                    ts.dirty.entry(other as Slot).or_default().push(k as u32);
-                }
-            }
-        }
-        if let Some(frames) = ts.kept.get_mut(slot as usize) {
-            *frames = Vec::new();
-        }
-        if let Some(index) = ts.index.as_mut() {
-            // Tombstoned now; bands with enough dead points are rebuilt from the live ones.
-            let members = &ts.members;
-            index.remove_episode(slot, &|s| {
-                if s == slot {
-                    None
-                } else {
-                    view_of(members, s)
-                }
-            });
-        }
-        if let Some(m) = ts.members[slot as usize].take() {
-            ts.order.remove(&m.seq);
-            ts.frames -= m.g.len();
+        if let Some(m) = ts.forget(slot) {
             self.infos.remove(&m.seq);
         }
-        ts.dirty.remove(&slot);
-        ts.dirty_episodes.remove(&slot);
         if ts.order.is_empty() {
             self.tasks.remove(&task);
             self.task_dim.remove(&task);
@@ -1012,8 +1094,9 @@ impl Writer {
     /// Adds a stored episode as the newest of its task: matches it against every earlier
     /// episode (earlier as `a`), and marks the frames whose matches changed.
     fn add(&mut self, stored: StoredEpisode) {
-        let info = Arc::new(info_of(&stored));
-        let StoredEpisode { seq, episode, .. } = stored;
+        let member = Member::new(stored);
+        let (seq, episode, g) = (member.seq, Arc::clone(&member.episode), &member.g);
+        let info = Arc::clone(&member.info);
         self.task_dim
             .entry(episode.task.clone())
             .or_insert_with(|| (episode.dim, episode.id.clone()));
@@ -1022,12 +1105,11 @@ impl Writer {
         let ts = self.tasks.entry(episode.task.clone()).or_default();
         let slot = ts.members.len() as Slot;
         let n = episode.len();
-        let g = episode.time_labels();
         let earlier: Vec<Slot> = match &ts.index {
             None => ts.order.values().copied().collect(),
             Some(index) => index.candidates(EpisodeView {
                 embeddings: &episode.embeddings,
-                g: &g,
+                g,
                 dim: episode.dim,
             }),
         };
@@ -1039,7 +1121,7 @@ impl Writer {
         let pairs = {
             let b = EpisodeView {
                 embeddings: &episode.embeddings,
-                g: &g,
+                g,
                 dim: episode.dim,
             };
             let views: Vec<EpisodeView<'_>> = earlier
@@ -1088,7 +1170,7 @@ impl Writer {
             .enumerate()
             .filter_map(|(s, f)| pair_of[s].map(|p| (s as Slot, f, p)))
             .collect();
-        let g_new = &g;
+        let g_new = g;
         let apply = |part: &mut [(Slot, &mut Vec<Vec<Kept>>, &PairMatches)]| {
             part.iter_mut()
                 .map(|(a, frames, pair)| {
@@ -1152,16 +1234,7 @@ impl Writer {
         ts.frames += n;
         self.by_id
             .insert(episode.id.clone(), (episode.task.clone(), slot));
-        ts.members.push(Some(Member {
-            corrected: g.clone(),
-            num_matches: vec![0; n],
-            advantage: vec![0.0; n],
-            best_kept: vec![f64::NEG_INFINITY; n],
-            episode,
-            g,
-            seq,
-            info,
-        }));
+        ts.members.push(Some(member));
         if let Some(index) = ts.index.as_mut() {
             if let Some(v) = view_of(&ts.members, slot) {
                 index.insert_episode(slot, v);
@@ -1436,6 +1509,7 @@ fn relabel(
         .collect();
     let mut stats = metrics::task_stats(task, &views, params, version);
     stats.engine = Some(if ts.index.is_some() { "hnsw" } else { "exact" }.to_string());
+    stats.index = ts.index.as_ref().map(TaskIndex::stats);
     let labels = labels
         .into_iter()
         .zip(&members)

@@ -1,0 +1,440 @@
+//! Checkpoints of the writer's derived state, for the hnsw engine.
+//!
+//! Why: the exact engine's state is a function of the stored episodes, and replaying them
+//! at start reproduces it bit for bit. The hnsw engine's is not cheap to replay (at 10^4
+//! episodes the replay is the whole ingest again) and depends on the order the graphs were
+//! grown and rebuilt in. So the writer saves, under `<data_dir>/index/`, every task's graphs
+//! (hnsw_rs dumps), the frames they index, the tombstones, and the kept representatives of
+//! every frame; at start they are loaded instead of rebuilt.
+//!
+//! Layout: `index/v<version>/` holds `manifest.json`, one `tNNNNN.state` per task (bincode,
+//! fixed-width little-endian) and its graphs' dumps; `index/CURRENT` names the complete one.
+//! A checkpoint directory is written in full and fsynced before `CURRENT` is renamed onto
+//! it, so a crash while checkpointing leaves the previous checkpoint in force.
+//!
+//! What is checked at load, and what happens otherwise:
+//! - the manifest's format, parameters and engine settings must be this run's, and each
+//!   task file's length and xxh3 must match the manifest: else the checkpoint is ignored and
+//!   the state is rebuilt from the store (logged);
+//! - every stored episode the checkpoint lacks must be newer than it: those are then added
+//!   on top (after a crash the store is ahead of the last checkpoint); episodes the
+//!   checkpoint holds and the store no longer does were deleted since, and are dropped;
+//! - a band graph whose dump is missing or damaged is rebuilt from the store's vectors
+//!   ([`crate::index::persist`]).
+//!
+//! What a restart cannot preserve: hnsw_rs draws each inserted point's level from a
+//! generator it seeds afresh for every graph, loaded or new, and exposes no way to resume it.
+//! Graphs grown after a restart therefore get other levels than they would have without
+//! one, and later nominations can differ within the engine's agreement bound. Labels served
+//! right after the restart are those from before it.
+
+use std::collections::HashMap;
+use std::io::{BufReader, BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use bincode::Options;
+use serde::{Deserialize, Serialize};
+
+use super::{view_of, EngineMode, Kept, Member, TaskState, Writer};
+use crate::correct::matches::Slot;
+use crate::index::persist::{file_sum, write_atomically, FileSum, IndexFile, PersistError};
+use crate::index::{IndexParams, TaskIndex};
+use crate::model::Params;
+use crate::store::StoredEpisode;
+
+/// Directory under the data directory.
+pub(super) const DIR: &str = "index";
+const CURRENT: &str = "CURRENT";
+const MANIFEST: &str = "manifest.json";
+const FORMAT: u32 = 1;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct EngineKey {
+    switch_frames: usize,
+    index: IndexParams,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Manifest {
+    format: u32,
+    corpus_version: u64,
+    params: Params,
+    engine: EngineKey,
+    tasks: Vec<TaskEntry>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct TaskEntry {
+    task: String,
+    file: FileSum,
+}
+
+/// A task's state as written (borrowing the writer's)...
+#[derive(Serialize)]
+struct TaskFileRef<'a> {
+    /// By slot: the ingest sequence number of the episode in it; `None` once deleted.
+    seqs: Vec<Option<u64>>,
+    kept: &'a [Vec<Vec<Kept>>],
+    index: Option<IndexFile>,
+}
+
+/// ...and as read back (the same encoding).
+#[derive(Deserialize)]
+pub(super) struct TaskFile {
+    seqs: Vec<Option<u64>>,
+    kept: Vec<Vec<Vec<Kept>>>,
+    index: Option<IndexFile>,
+}
+
+/// A checkpoint that passed every check against the store.
+pub(super) struct Checkpoint {
+    dir: PathBuf,
+    pub(super) corpus_version: u64,
+    tasks: Vec<(String, TaskFile)>,
+}
+
+/// What loading a checkpoint did.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct Restored {
+    pub(super) corpus_version: u64,
+    pub(super) bands_loaded: usize,
+    pub(super) bands_rebuilt: usize,
+    pub(super) added_since: usize,
+    pub(super) deleted_since: usize,
+}
+
+fn codec() -> impl Options {
+    bincode::DefaultOptions::new()
+        .with_fixint_encoding()
+        .with_little_endian()
+}
+
+fn io_err(path: &Path, source: std::io::Error) -> PersistError {
+    PersistError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+fn engine_key(engine: &EngineMode) -> Option<EngineKey> {
+    match *engine {
+        EngineMode::Exact => None,
+        EngineMode::Hnsw {
+            switch_frames,
+            index,
+        } => Some(EngineKey {
+            switch_frames,
+            index,
+        }),
+    }
+}
+
+/// A writer that hashes what passes through it.
+struct Hashing<W> {
+    inner: W,
+    hash: twox_hash::XxHash3_64,
+    len: u64,
+}
+
+impl<W: Write> Write for Hashing<W> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(buf)?;
+        std::hash::Hasher::write(&mut self.hash, &buf[..n]);
+        self.len += n as u64;
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+fn sync_dir(dir: &Path) -> Result<(), PersistError> {
+    std::fs::File::open(dir)
+        .and_then(|f| f.sync_all())
+        .map_err(|e| io_err(dir, e))
+}
+
+/// Writes the writer's state as the checkpoint of its current version, then makes it the
+/// current one and removes the older ones. Does nothing with the exact engine.
+pub(super) fn save(w: &Writer) -> Result<Option<PathBuf>, PersistError> {
+    let Some(engine) = engine_key(&w.opts.engine) else {
+        return Ok(None);
+    };
+    let root = w.store.dir().join(DIR);
+    std::fs::create_dir_all(&root).map_err(|e| io_err(&root, e))?;
+    let name = format!("v{:012}", w.version);
+    let dir = root.join(&name);
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).map_err(|e| io_err(&dir, e))?;
+    }
+    std::fs::create_dir(&dir).map_err(|e| io_err(&dir, e))?;
+    let mut tasks = Vec::with_capacity(w.tasks.len());
+    for (i, (task, ts)) in w.tasks.iter().enumerate() {
+        let stem = format!("t{i:05}");
+        let index = ts
+            .index
+            .as_ref()
+            .map(|ix| ix.save(&dir, &stem))
+            .transpose()?;
+        let file = TaskFileRef {
+            seqs: ts
+                .members
+                .iter()
+                .map(|m| m.as_ref().map(|m| m.seq))
+                .collect(),
+            kept: &ts.kept,
+            index,
+        };
+        let fname = format!("{stem}.state");
+        let path = dir.join(&fname);
+        let f = std::fs::File::create(&path).map_err(|e| io_err(&path, e))?;
+        let mut out = Hashing {
+            inner: BufWriter::new(f),
+            hash: twox_hash::XxHash3_64::new(),
+            len: 0,
+        };
+        codec()
+            .serialize_into(&mut out, &file)
+            .map_err(|e| io_err(&path, std::io::Error::other(e)))?;
+        out.flush().map_err(|e| io_err(&path, e))?;
+        let (len, xxh3) = (out.len, std::hash::Hasher::finish(&out.hash));
+        let f = out
+            .inner
+            .into_inner()
+            .map_err(|e| io_err(&path, e.into_error()))?;
+        f.sync_all().map_err(|e| io_err(&path, e))?;
+        tasks.push(TaskEntry {
+            task: task.clone(),
+            file: FileSum {
+                name: fname,
+                len,
+                xxh3,
+            },
+        });
+    }
+    let manifest = Manifest {
+        format: FORMAT,
+        corpus_version: w.version,
+        params: w.opts.params,
+        engine,
+        tasks,
+    };
+    let text =
+        serde_json::to_vec_pretty(&manifest).map_err(|e| io_err(&dir, std::io::Error::other(e)))?;
+    write_atomically(&dir.join(MANIFEST), &text)?;
+    sync_dir(&dir)?;
+    write_atomically(&root.join(CURRENT), name.as_bytes())?;
+    sync_dir(&root)?;
+    // The older checkpoints are superseded; failing to remove one costs only disk space.
+    if let Ok(entries) = std::fs::read_dir(&root) {
+        for e in entries.flatten() {
+            let n = e.file_name();
+            let n = n.to_string_lossy();
+            if n.starts_with('v') && n != name && e.path().is_dir() {
+                if let Err(err) = std::fs::remove_dir_all(e.path()) {
+                    tracing::warn!("old checkpoint {n} not removed: {err}");
+                }
+            }
+        }
+    }
+    Ok(Some(dir))
+}
+
+/// The current checkpoint under `data_dir`, if there is one and it is this run's and
+/// consistent with the stored `episodes` at `store_version`. Every reason to ignore one is
+/// logged.
+pub(super) fn load(
+    data_dir: &Path,
+    params: &Params,
+    engine: &EngineMode,
+    store_version: u64,
+    episodes: &[StoredEpisode],
+) -> Option<Checkpoint> {
+    let key = engine_key(engine)?;
+    let root = data_dir.join(DIR);
+    let name = match std::fs::read_to_string(root.join(CURRENT)) {
+        Ok(n) => n.trim().to_string(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            if !episodes.is_empty() {
+                tracing::info!("no index checkpoint: the hnsw state is rebuilt from the store");
+            }
+            return None;
+        }
+        Err(e) => {
+            tracing::warn!("index checkpoint not readable ({e}): rebuilt from the store");
+            return None;
+        }
+    };
+    match check(&root, &name, params, &key, store_version, episodes) {
+        Ok(c) => Some(c),
+        Err(why) => {
+            tracing::warn!(checkpoint = %name, "index checkpoint not used ({why}): the hnsw state is rebuilt from the store");
+            None
+        }
+    }
+}
+
+fn check(
+    root: &Path,
+    name: &str,
+    params: &Params,
+    key: &EngineKey,
+    store_version: u64,
+    episodes: &[StoredEpisode],
+) -> Result<Checkpoint, String> {
+    if name.is_empty() || !name.chars().all(|c| c.is_ascii_alphanumeric()) {
+        return Err(format!("{CURRENT} names {name:?}"));
+    }
+    let dir = root.join(name);
+    let text = std::fs::read(dir.join(MANIFEST)).map_err(|e| format!("{MANIFEST}: {e}"))?;
+    let m: Manifest = serde_json::from_slice(&text).map_err(|e| format!("{MANIFEST}: {e}"))?;
+    if m.format != FORMAT {
+        return Err(format!("format {} (this build writes {FORMAT})", m.format));
+    }
+    if m.params != *params || m.engine != *key {
+        return Err("made with other engine parameters".into());
+    }
+    if m.corpus_version > store_version {
+        return Err(format!(
+            "it is at corpus version {}, the store at {store_version}",
+            m.corpus_version
+        ));
+    }
+    let by_seq: HashMap<u64, &StoredEpisode> = episodes.iter().map(|e| (e.seq, e)).collect();
+    let mut covered = 0usize;
+    let mut tasks = Vec::with_capacity(m.tasks.len());
+    for t in m.tasks {
+        let path = dir.join(&t.file.name);
+        let (len, xxh3) = file_sum(&path).map_err(|e| format!("{}: {e}", t.file.name))?;
+        if len != t.file.len || xxh3 != t.file.xxh3 {
+            return Err(format!("{} is damaged (length or checksum)", t.file.name));
+        }
+        let f = std::fs::File::open(&path).map_err(|e| format!("{}: {e}", t.file.name))?;
+        let file: TaskFile = codec()
+            .with_limit(len)
+            .deserialize_from(BufReader::new(f))
+            .map_err(|e| format!("{}: {e}", t.file.name))?;
+        let slots = file.seqs.len();
+        if file.kept.len() != slots {
+            return Err(format!(
+                "{}: kept lists for {} of {slots} slots",
+                t.task,
+                file.kept.len()
+            ));
+        }
+        for (slot, seq) in file.seqs.iter().enumerate() {
+            let Some(e) = seq.and_then(|s| by_seq.get(&s)) else {
+                continue;
+            };
+            covered += 1;
+            if e.episode.task != t.task || e.episode.len() != file.kept[slot].len() {
+                return Err(format!(
+                    "slot {slot} of task {} does not hold episode {} as stored",
+                    t.task, e.episode.id
+                ));
+            }
+        }
+        let bad_slot = file
+            .kept
+            .iter()
+            .flatten()
+            .flatten()
+            .any(|k| k.slot as usize >= slots);
+        if bad_slot {
+            return Err(format!("{}: a representative in an unknown slot", t.task));
+        }
+        if let Some(ix) = &file.index {
+            let unknown = ix.live.len() > slots
+                || ix
+                    .bands
+                    .iter()
+                    .flat_map(|b| &b.frames)
+                    .any(|f| f.slot as usize >= slots);
+            if unknown {
+                return Err(format!("{}: graph points in unknown slots", t.task));
+            }
+        }
+        tasks.push((t.task, file));
+    }
+    // Stored episodes the checkpoint lacks must have come after it.
+    let newer = episodes
+        .iter()
+        .filter(|e| e.version_added > m.corpus_version)
+        .count();
+    if covered + newer != episodes.len() {
+        return Err(format!(
+            "the store holds {} episodes from before it that it lacks",
+            episodes.len() - covered - newer
+        ));
+    }
+    Ok(Checkpoint {
+        dir,
+        corpus_version: m.corpus_version,
+        tasks,
+    })
+}
+
+/// Puts a checked checkpoint's state into a fresh writer, then brings it up to the store:
+/// episodes deleted since are dropped, episodes added since are added in ingest order.
+/// Every live frame is left dirty, so the next publish labels the whole corpus.
+pub(super) fn restore(w: &mut Writer, ck: Checkpoint, episodes: Vec<StoredEpisode>) -> Restored {
+    let mut by_seq: HashMap<u64, StoredEpisode> =
+        episodes.into_iter().map(|e| (e.seq, e)).collect();
+    let mut out = Restored {
+        corpus_version: ck.corpus_version,
+        ..Restored::default()
+    };
+    for (task, file) in ck.tasks {
+        let mut ts = TaskState::default();
+        let mut gone: Vec<Slot> = Vec::new();
+        for (slot, seq) in file.seqs.iter().enumerate() {
+            let slot = slot as Slot;
+            match seq.and_then(|s| by_seq.remove(&s)) {
+                Some(stored) => {
+                    let m = Member::new(stored);
+                    let e = &m.episode;
+                    w.task_dim
+                        .entry(task.clone())
+                        .or_insert_with(|| (e.dim, e.id.clone()));
+                    w.by_id.insert(e.id.clone(), (task.clone(), slot));
+                    w.infos.insert(m.seq, Arc::clone(&m.info));
+                    ts.order.insert(m.seq, slot);
+                    ts.frames += m.g.len();
+                    ts.dirty.insert(slot, (0..m.g.len() as u32).collect());
+                    ts.members.push(Some(m));
+                }
+                None => {
+                    if seq.is_some() {
+                        gone.push(slot);
+                    }
+                    ts.members.push(None);
+                }
+            }
+        }
+        ts.kept = file.kept;
+        if let Some(ixf) = file.index {
+            let members = &ts.members;
+            let (index, report) = TaskIndex::load(ixf, &ck.dir, &|s| view_of(members, s));
+            out.bands_loaded += report.loaded;
+            out.bands_rebuilt += report.rebuilt;
+            ts.index = Some(index);
+        }
+        for slot in gone {
+            ts.forget(slot);
+            out.deleted_since += 1;
+        }
+        if ts.order.is_empty() {
+            w.task_dim.remove(&task);
+        } else {
+            w.tasks.insert(task, ts);
+        }
+    }
+    let mut rest: Vec<StoredEpisode> = by_seq.into_values().collect();
+    rest.sort_by_key(|e| e.seq);
+    out.added_since = rest.len();
+    for e in rest {
+        w.add(e);
+    }
+    out
+}
