@@ -439,3 +439,50 @@ fn server_log_len(dir: &std::path::Path) -> usize {
         .map(|s| s.len())
         .unwrap_or(0)
 }
+
+/// `engine.checkpoint_every`: the writer checkpoints every n versions, so a kill -9 leaves
+/// at most n − 1 episodes for the next start to add on top of the last checkpoint.
+#[test]
+fn periodic_checkpoints_bound_what_a_crash_replays() {
+    let tmp = tempdir();
+    let data = tmp.path().join("data");
+    let cfg = tmp.path().join("urvc.toml");
+    std::fs::write(
+        &cfg,
+        SERVE_CONFIG.replace("[engine]\n", "[engine]\ncheckpoint_every = 4\n"),
+    )
+    .expect("config");
+    let cfg_arg = cfg.to_string_lossy().to_string();
+    let env = [("RUST_LOG", "info,hnsw_rs=warn")];
+    let args = ["--config", cfg_arg.as_str()];
+    let all = serve_corpus();
+    let server = Server::start(tmp.path(), &env, &args);
+    // 22 versions: checkpoints at 4, 8, ..., 20; versions 21 and 22 come after the last.
+    for r in &all[..22] {
+        let (s, v) = server.post_one(r);
+        assert_eq!(s, 201, "{v}");
+    }
+    assert_eq!(server.version(), 22);
+    let current = std::fs::read_to_string(data.join("index/CURRENT")).expect("CURRENT");
+    assert_eq!(current.trim(), "v000000000020");
+    let older: Vec<_> = std::fs::read_dir(data.join("index"))
+        .expect("index dir")
+        .flatten()
+        .filter(|e| e.path().is_dir())
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .collect();
+    assert_eq!(older, vec!["v000000000020".to_string()], "superseded ones removed");
+    let ids: Vec<String> = all[..22].iter().map(|r| r.episode_id.clone()).collect();
+    server.kill9();
+    let mark = server_log_len(tmp.path());
+    let server = Server::start(tmp.path(), &env, &args);
+    let log = log_since(&server, mark);
+    assert!(log.contains("checkpoint_version=20"), "{log}");
+    assert!(log.contains("added_since=2"), "{log}");
+    let mut listed = server.list();
+    listed.sort();
+    let mut want = ids.clone();
+    want.sort();
+    assert_eq!(listed, want);
+    assert_eq!(engine_of(&server), "hnsw");
+}
