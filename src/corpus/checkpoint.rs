@@ -36,7 +36,7 @@ use std::sync::Arc;
 use bincode::Options;
 use serde::{Deserialize, Serialize};
 
-use super::{view_of, EngineMode, Kept, Member, TaskState, Writer};
+use super::{episode_of, view_of, EngineMode, Kept, Member, TaskState, Writer};
 use crate::correct::matches::Slot;
 use crate::index::persist::{file_sum, write_atomically, FileSum, IndexFile, PersistError};
 use crate::index::{IndexParams, TaskIndex};
@@ -423,6 +423,11 @@ pub(super) fn restore(w: &mut Writer, ck: Checkpoint, episodes: Vec<StoredEpisod
         for slot in gone {
             ts.forget(slot);
             out.deleted_since += 1;
+        }
+        // A checkpoint can hold bands whose rebuild was in flight when it was written.
+        if let Some(index) = ts.index.as_mut() {
+            let members = &ts.members;
+            index.rebuild_due(&|s| episode_of(members, s));
         }
         if ts.order.is_empty() {
             w.task_dim.remove(&task);

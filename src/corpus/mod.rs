@@ -806,7 +806,7 @@ impl TaskState {
                 if s == slot {
                     None
                 } else {
-                    view_of(members, s)
+                    episode_of(members, s)
                 }
             });
         }
@@ -816,6 +816,20 @@ impl TaskState {
         self.dirty.remove(&slot);
         self.dirty_episodes.remove(&slot);
         Some(m)
+    }
+}
+
+fn episode_of(members: &[Option<Member>], slot: Slot) -> Option<Arc<Episode>> {
+    Some(Arc::clone(&members.get(slot as usize)?.as_ref()?.episode))
+}
+
+impl TaskState {
+    /// Swaps in the band graphs rebuilt in the background since the last write.
+    fn poll_rebuilds(&mut self) {
+        if let Some(index) = self.index.as_mut() {
+            let members = &self.members;
+            index.poll_rebuilds(&|s| view_of(members, s));
+        }
     }
 }
 
@@ -1072,6 +1086,7 @@ impl Writer {
         self.version = version;
         self.by_id.remove(id);
         let ts = self.tasks.entry(task.clone()).or_default();
+        ts.poll_rebuilds();
         if let Some(m) = ts.forget(slot) {
             self.infos.remove(&m.seq);
         }
@@ -1103,6 +1118,7 @@ impl Writer {
         self.infos.insert(seq, Arc::clone(&info));
         let episode_task = episode.task.clone();
         let ts = self.tasks.entry(episode.task.clone()).or_default();
+        ts.poll_rebuilds();
         let slot = ts.members.len() as Slot;
         let n = episode.len();
         let earlier: Vec<Slot> = match &ts.index {

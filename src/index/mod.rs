@@ -23,12 +23,19 @@
 //!
 //! Deletion: hnsw_rs cannot delete. A deleted episode's points stay in the graphs as
 //! tombstones, filtered out of every result; a band whose dead share passes
-//! [`IndexParams::rebuild_dead_share`] is rebuilt from the live episodes.
+//! [`IndexParams::rebuild_dead_share`] is rebuilt from the live episodes on a background
+//! thread (at 10^4 episodes a band holds ~10^5 points: a minute of inserts the writer must
+//! not wait for). Meanwhile the old graph keeps serving, tombstones filtered, and frames
+//! inserted into it are also queued for the new one; the writer swaps the new graph in at
+//! its next write once it is ready ([`TaskIndex::poll_rebuilds`]), and a checkpoint waits
+//! for every rebuild in flight ([`TaskIndex::finish_rebuilds`]).
 
 pub mod persist;
 pub mod projection;
 
 use std::collections::HashMap;
+use std::sync::mpsc;
+use std::sync::Arc;
 
 use hnsw_rs::anndists::dist::DistL2;
 use hnsw_rs::hnsw::Hnsw;
@@ -37,6 +44,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::correct::exact::{in_band, EpisodeView};
 use crate::correct::matches::Slot;
+use crate::model::Episode;
 pub use projection::Projection;
 
 /// How the graphs are built and searched. Defaults measured with `urvc bench agreement`
@@ -185,7 +193,23 @@ pub struct TaskIndex {
     rebuilds: usize,
     /// Bands loaded from a checkpoint at start.
     bands_loaded: usize,
+    /// Per band: the rebuild running in the background, if any.
+    pending: Vec<Option<Rebuild>>,
 }
+
+/// A band's rebuild in flight.
+struct Rebuild {
+    /// In a mutex only to keep the index `Sync` (queries share it across threads); only the
+    /// writer, holding `&mut`, reads it.
+    done: std::sync::Mutex<mpsc::Receiver<BandGraph>>,
+    /// Frames inserted into the old graph since the rebuild started, in order: they are
+    /// inserted into the new one before it is swapped in.
+    inserted: Vec<IndexedFrame>,
+}
+
+/// The live frames of a band to rebuild, grouped by episode (in graph order), with the
+/// episodes' vectors: what the background thread needs, owned.
+type RebuildInput = Vec<(Arc<Episode>, Vec<IndexedFrame>)>;
 
 /// What `/v1/stats` reports of a task's graphs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -220,6 +244,7 @@ impl TaskIndex {
             live_count: 0,
             rebuilds: 0,
             bands_loaded: 0,
+            pending: (0..params.bands()).map(|_| None).collect(),
         }
     }
 
@@ -283,6 +308,15 @@ impl TaskIndex {
                 per_band[self.band_of(g)].push(k as u32);
             }
         }
+        for (pending, ks) in self.pending.iter_mut().zip(&per_band) {
+            if let Some(r) = pending.as_mut() {
+                r.inserted.extend(ks.iter().map(|&k| IndexedFrame {
+                    slot,
+                    k,
+                    g: view.g[k as usize],
+                }));
+            }
+        }
         self.bands
             .par_iter_mut()
             .zip(per_band.par_iter())
@@ -300,34 +334,155 @@ impl TaskIndex {
             });
     }
 
-    /// Marks episode `slot` deleted, and rebuilds the bands whose dead share passed the
-    /// threshold, re-projecting live episodes' frames from `source`.
-    pub fn remove_episode<'a>(
-        &mut self,
-        slot: Slot,
-        source: &dyn Fn(Slot) -> Option<EpisodeView<'a>>,
-    ) {
+    /// Marks episode `slot` deleted, and starts a background rebuild of each band whose
+    /// dead share passed the threshold (one at a time per band), from the live episodes'
+    /// vectors `source` gives.
+    pub fn remove_episode(&mut self, slot: Slot, source: &dyn Fn(Slot) -> Option<Arc<Episode>>) {
         let s = slot as usize;
         if s >= self.live.len() || !self.live[s] {
             return;
         }
         self.live[s] = false;
         self.live_count -= 1;
-        let mut stale = Vec::new();
-        for (b, band) in self.bands.iter_mut().enumerate() {
+        for band in self.bands.iter_mut() {
             band.dead += band.frames.iter().filter(|f| f.slot == slot).count();
-            if band.dead > 0
-                && band.dead as f64 >= self.params.rebuild_dead_share * band.frames.len() as f64
-            {
-                stale.push(b);
-            }
         }
-        for b in stale {
-            self.rebuild_band(b, source);
+        self.rebuild_due(source);
+    }
+
+    /// Starts a background rebuild of every band whose dead share passed the threshold and
+    /// that has none in flight.
+    pub fn rebuild_due(&mut self, source: &dyn Fn(Slot) -> Option<Arc<Episode>>) {
+        let share = self.params.rebuild_dead_share;
+        let due: Vec<usize> = (0..self.bands.len())
+            .filter(|&b| {
+                let band = &self.bands[b];
+                band.dead > 0
+                    && band.dead as f64 >= share * band.frames.len() as f64
+                    && self.pending[b].is_none()
+            })
+            .collect();
+        for b in due {
+            self.start_rebuild(b, source);
         }
     }
 
-    /// Rebuilds one band's graph from its live frames.
+    /// Starts rebuilding band `b` from its live frames on a background thread.
+    fn start_rebuild(&mut self, b: usize, source: &dyn Fn(Slot) -> Option<Arc<Episode>>) {
+        let mut input: RebuildInput = Vec::new();
+        for f in &self.bands[b].frames {
+            if !self.live.get(f.slot as usize).copied().unwrap_or(false) {
+                continue;
+            }
+            match input.last_mut() {
+                Some((_, list)) if list.last().is_some_and(|l| l.slot == f.slot) => list.push(*f),
+                _ => {
+                    let Some(e) = source(f.slot) else { continue };
+                    input.push((e, vec![*f]));
+                }
+            }
+        }
+        let (tx, rx) = mpsc::channel();
+        let (params, proj, dead) = (self.params, self.proj.clone(), self.bands[b].dead);
+        let spawned = std::thread::Builder::new()
+            .name(format!("urvc-band-{b}"))
+            .spawn(move || {
+                let fresh = build_band(&params, &proj, &input);
+                tracing::info!(
+                    band = b,
+                    dead,
+                    live = fresh.frames.len(),
+                    "band graph rebuilt without deleted episodes"
+                );
+                // The writer may have stopped waiting (shut down): nothing to do then.
+                let _ = tx.send(fresh);
+            });
+        match spawned {
+            Ok(_) => {
+                self.pending[b] = Some(Rebuild {
+                    done: std::sync::Mutex::new(rx),
+                    inserted: Vec::new(),
+                })
+            }
+            // No thread to be had: the tombstones keep being filtered; retried at the next
+            // deletion in this band.
+            Err(e) => tracing::warn!(band = b, "band rebuild not started: {e}"),
+        }
+    }
+
+    /// Swaps in the rebuilt graphs that are ready, after inserting the frames that arrived
+    /// meanwhile (`source` gives their vectors). Returns how many were swapped.
+    pub fn poll_rebuilds<'a>(&mut self, source: &dyn Fn(Slot) -> Option<EpisodeView<'a>>) -> usize {
+        self.collect_rebuilds(source, false)
+    }
+
+    /// Waits for every rebuild in flight and swaps it in.
+    pub fn finish_rebuilds<'a>(&mut self, source: &dyn Fn(Slot) -> Option<EpisodeView<'a>>) {
+        self.collect_rebuilds(source, true);
+    }
+
+    fn collect_rebuilds<'a>(
+        &mut self,
+        source: &dyn Fn(Slot) -> Option<EpisodeView<'a>>,
+        wait: bool,
+    ) -> usize {
+        let mut swapped = 0;
+        for b in 0..self.pending.len() {
+            let Some(r) = self.pending[b].as_ref() else {
+                continue;
+            };
+            let got = {
+                let rx = match r.done.lock() {
+                    Ok(rx) => rx,
+                    Err(p) => p.into_inner(),
+                };
+                if wait {
+                    rx.recv().map_err(|_| mpsc::TryRecvError::Disconnected)
+                } else {
+                    rx.try_recv()
+                }
+            };
+            let mut fresh = match got {
+                Ok(f) => f,
+                Err(mpsc::TryRecvError::Empty) => continue,
+                Err(mpsc::TryRecvError::Disconnected) => {
+                    tracing::error!(
+                        band = b,
+                        "band rebuild thread died; tombstones stay filtered"
+                    );
+                    self.pending[b] = None;
+                    continue;
+                }
+            };
+            let Some(r) = self.pending[b].take() else {
+                continue;
+            };
+            let p = self.proj.out_dim;
+            let mut y = Vec::new();
+            for f in r.inserted {
+                let Some(view) = source(f.slot) else { continue };
+                let k = f.k as usize;
+                self.proj
+                    .project(&view.embeddings[k * view.dim..(k + 1) * view.dim], &mut y);
+                let id = fresh.frames.len();
+                fresh.frames.push(f);
+                fresh.graph.insert_slice((&y[..p], id));
+            }
+            // Episodes deleted while it was being built are tombstones in it too.
+            fresh.dead = fresh
+                .frames
+                .iter()
+                .filter(|f| !self.live.get(f.slot as usize).copied().unwrap_or(false))
+                .count();
+            self.bands[b] = fresh;
+            self.rebuilds += 1;
+            swapped += 1;
+        }
+        swapped
+    }
+
+    /// Rebuilds one band's graph from its live frames, here and now (at load, for a graph
+    /// file that could not be read).
     fn rebuild_band<'a>(&mut self, b: usize, source: &dyn Fn(Slot) -> Option<EpisodeView<'a>>) {
         let old = std::mem::replace(&mut self.bands[b], BandGraph::new(&self.params, 0));
         let dead = old.dead;
@@ -445,6 +600,26 @@ impl TaskIndex {
     }
 }
 
+/// A band's graph over `input`'s frames, in order.
+fn build_band(params: &IndexParams, proj: &Projection, input: &RebuildInput) -> BandGraph {
+    let mut fresh = BandGraph::new(params, input.iter().map(|(_, l)| l.len()).sum());
+    let p = proj.out_dim;
+    let mut y = Vec::new();
+    for (e, frames) in input {
+        for f in frames {
+            let k = f.k as usize;
+            let Some(row) = e.embeddings.get(k * e.dim..(k + 1) * e.dim) else {
+                continue;
+            };
+            proj.project(row, &mut y);
+            let id = fresh.frames.len();
+            fresh.frames.push(*f);
+            fresh.graph.insert_slice((&y[..p], id));
+        }
+    }
+    fresh
+}
+
 /// Fits a projection on an even sample of at most `params.fit_frames` frames of `views`.
 pub fn fit_projection(views: &[EpisodeView<'_>], params: &IndexParams) -> Projection {
     let dim = views.first().map_or(0, |v| v.dim);
@@ -499,4 +674,97 @@ pub fn candidate_pairs(
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::validate;
+    use crate::synth::{generate, SynthConfig};
+
+    fn episodes(n: usize) -> Vec<Arc<Episode>> {
+        generate(&SynthConfig {
+            episodes: n,
+            frames: 16,
+            dim: 12,
+            seed: 3,
+            ..SynthConfig::default()
+        })
+        .into_iter()
+        .map(|r| Arc::new(validate(r).expect("valid synthetic episode")))
+        .collect()
+    }
+
+    /// Deleting past the dead share rebuilds in the background: meanwhile the deleted
+    /// episodes are never nominated and new frames go into both graphs; once swapped in, the
+    /// band holds exactly the live frames, new ones included.
+    #[test]
+    fn background_rebuild_drops_the_dead_and_keeps_what_arrived_meanwhile() {
+        let eps = episodes(12);
+        let gs: Vec<Vec<f64>> = eps.iter().map(|e| e.time_labels()).collect();
+        let view = |s: Slot| -> Option<EpisodeView<'_>> {
+            let e = eps.get(s as usize)?;
+            Some(EpisodeView {
+                embeddings: &e.embeddings,
+                g: &gs[s as usize],
+                dim: e.dim,
+            })
+        };
+        let params = IndexParams {
+            episodes_per_query: 2,
+            rebuild_dead_share: 0.2,
+            insert_stride: 1,
+            ..IndexParams::default()
+        };
+        let initial: Vec<(Slot, EpisodeView<'_>)> =
+            (0..10).map(|s| (s, view(s).expect("view"))).collect();
+        let mut index = TaskIndex::build(params, 0.3, 0.0, &initial);
+        let before = index.stats();
+        let frames =
+            |slots: &[Slot]| -> usize { slots.iter().map(|&s| eps[s as usize].len()).sum() };
+        assert_eq!(before.points, frames(&[0, 1, 2, 3, 4, 5, 6, 7, 8, 9]));
+        let arc = |s: Slot| eps.get(s as usize).cloned();
+        index.remove_episode(1, &arc);
+        assert!(
+            index.pending.iter().all(Option::is_none),
+            "10% dead: below the share"
+        );
+        index.remove_episode(4, &arc);
+        assert!(
+            index.pending.iter().any(Option::is_some),
+            "20% dead: rebuilds started"
+        );
+        // Arrives, and is deleted, while the rebuilds run.
+        index.insert_episode(10, view(10).expect("view"));
+        index.remove_episode(7, &arc);
+        for s in 0..12 {
+            if let Some(v) = view(s) {
+                let c = index.candidates(v);
+                assert!(!c.iter().any(|x| [1, 4, 7].contains(x)), "{c:?}");
+            }
+        }
+        index.finish_rebuilds(&view);
+        assert!(index.pending.iter().all(Option::is_none));
+        let after = index.stats();
+        // Episode 7 died after the rebuilds took their input: a tombstone in the new graphs.
+        assert_eq!(after.dead, frames(&[7]), "{after:?}");
+        assert_eq!(
+            after.points,
+            frames(&[0, 2, 3, 5, 6, 7, 8, 9, 10]),
+            "{after:?}"
+        );
+        assert_eq!(after.live_episodes, 8);
+        assert!(after.bands_rebuilt >= 1);
+        let mut slots: Vec<Slot> = index
+            .bands
+            .iter()
+            .flat_map(|b| b.frames.iter().map(|f| f.slot))
+            .collect();
+        slots.sort_unstable();
+        slots.dedup();
+        assert_eq!(slots, vec![0, 2, 3, 5, 6, 7, 8, 9, 10]);
+        for b in &index.bands {
+            assert_eq!(b.graph.get_nb_point(), b.frames.len());
+        }
+    }
 }
