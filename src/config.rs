@@ -4,7 +4,8 @@
 //!
 //! Every key has one environment variable, `URVC_` + the key in upper case (keys are unique
 //! across sections): `URVC_LISTEN`, `URVC_DATA_DIR`, `URVC_MAX_BODY_BYTES`, `URVC_TOKEN`,
-//! `URVC_KEEP_VERSIONS`, `URVC_DIAGNOSTICS`, `URVC_AUTH_READ`, `URVC_MAX_QUEUED_WRITES`,
+//! `URVC_KEEP_VERSIONS`, `URVC_DIAGNOSTICS`, `URVC_DIAGNOSTICS_MAX_EPISODES`, `URVC_AUTH_READ`,
+//! `URVC_MAX_QUEUED_WRITES`,
 //! `URVC_CORS_ORIGINS` (comma-separated), `URVC_ENGINE`, `URVC_AUTO_SWITCH_FRAMES`,
 //! `URVC_CHECKPOINT_EVERY`, `URVC_TAU`,
 //! `URVC_RHO`, `URVC_TOP_M` (`none` for uncapped), `URVC_HORIZON`, `URVC_POSITIVE_FRAC`,
@@ -100,6 +101,9 @@ pub struct ServerConfig {
     /// Compute the informativeness diagnostics of `/v1/stats` in the background (the batch
     /// product of a task, once per version read); false answers them as `"off"`.
     pub diagnostics: bool,
+    /// The diagnostics of a task with more episodes are computed on this many, evenly
+    /// spaced in ingest order (0: always all of them).
+    pub diagnostics_max_episodes: usize,
     /// Reads (every GET but `/healthz`) need the token too; needs `token`.
     pub auth_read: bool,
     /// Writes admitted at once (reading, queued or being applied); past it 503 + Retry-After.
@@ -119,6 +123,8 @@ impl Default for ServerConfig {
             token: None,
             keep_versions: 16,
             diagnostics: true,
+            // ~60k frames at 150 per episode: ~20 s of one core per computation.
+            diagnostics_max_episodes: 400,
             auth_read: false,
             max_queued_writes: 64,
             cors_origins: Vec::new(),
@@ -312,6 +318,9 @@ impl Config {
         }
         if let Some(v) = env("URVC_DIAGNOSTICS") {
             s.diagnostics = parse("URVC_DIAGNOSTICS", &v)?;
+        }
+        if let Some(v) = env("URVC_DIAGNOSTICS_MAX_EPISODES") {
+            s.diagnostics_max_episodes = parse("URVC_DIAGNOSTICS_MAX_EPISODES", &v)?;
         }
         if let Some(v) = env("URVC_AUTH_READ") {
             s.auth_read = parse("URVC_AUTH_READ", &v)?;

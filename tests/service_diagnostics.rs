@@ -182,3 +182,32 @@ fn diagnostics_switched_off_are_answered_as_off() {
     assert!(v["diagnostics"].is_null() && v["diagnostics_version"].is_null());
     assert_eq!(v["episodes"], 12, "the stats themselves are there");
 }
+
+/// Past `server.diagnostics_max_episodes` a task is judged on that many episodes, evenly
+/// spaced in ingest order (first and last included): the answer says so, and it is what
+/// `urvc stats` gives on those episodes.
+#[test]
+fn a_large_task_is_judged_on_an_even_sample_and_says_so() {
+    let tmp = tempdir();
+    let server = Server::start(tmp.path(), &[("URVC_DIAGNOSTICS_MAX_EPISODES", "5")], &[]);
+    let good = corpus("good", 1.0, 0.0, 6);
+    let (s, v) = server.post_ndjson(&good.iter().collect::<Vec<_>>());
+    assert_eq!(s, 201, "{v}");
+    let served = settled_stats(&server, "good");
+    assert_eq!(
+        served["diagnostics_sample"],
+        serde_json::json!({"episodes": 5, "of": good.len()}),
+        "{served}"
+    );
+    // 12 episodes, 5 evenly spaced: positions 0, 2, 5, 8, 11.
+    let sample: Vec<&EpisodeRecord> = [0, 2, 5, 8, 11].iter().map(|&i| &good[i]).collect();
+    let cli = cli_stats(tmp.path(), &sample);
+    assert_eq!(served["diagnostics"], cli[0]["diagnostics"]);
+    // Below the cap: every episode, and no sample reported.
+    let server2_dir = tempdir();
+    let server2 = Server::start(server2_dir.path(), &[], &[]);
+    let (s, v) = server2.post_ndjson(&good.iter().collect::<Vec<_>>());
+    assert_eq!(s, 201, "{v}");
+    let all = settled_stats(&server2, "good");
+    assert!(all["diagnostics_sample"].is_null(), "{all}");
+}

@@ -15,6 +15,13 @@
 //! - `"pending"` — none has finished yet (`"diagnostics": null`);
 //! - `"off"` — switched off by `server.diagnostics = false` (`"diagnostics": null`).
 //!
+//! A large task is judged on a sample: past `server.diagnostics_max_episodes` episodes the
+//! computation runs on that many, evenly spaced in ingest order (`urvc stats` on the same
+//! episodes gives the same answer), and the answer says so in `diagnostics_sample`
+//! (`{"episodes": n, "of": N}`; `null` when every episode was used). The verdict is a
+//! statistic of the corpus, and the full product of a 10^4-episode task would keep one of the
+//! two cores busy for hours.
+//!
 //! Why one thread, and a plain OS thread: the computation is the full O(frames²) batch
 //! product, which must neither starve the writer and the HTTP workers of the two cores nor
 //! hold up shutdown (a detached thread ends with the process; Tokio's blocking pool would be
@@ -34,12 +41,22 @@ struct Job {
     task: String,
     version: u64,
     episodes: Vec<Arc<Episode>>,
+    /// The task's episode count when `episodes` is a sample of them.
+    sampled_from: Option<usize>,
+}
+
+/// The finished diagnostics of one task version.
+struct Done {
+    version: u64,
+    diagnostics: Arc<Diagnostics>,
+    /// `(episodes used, episodes in the task)` when they were computed on a sample.
+    sample: Option<(usize, usize)>,
 }
 
 #[derive(Default)]
 struct TaskState {
     /// The latest finished diagnostics and the task version they belong to.
-    done: Option<(u64, Arc<Diagnostics>)>,
+    done: Option<Done>,
     /// The task version last queued (queued or running).
     requested: Option<u64>,
 }
@@ -51,6 +68,8 @@ pub struct DiagnosticsCache {
     states: States,
     /// `None` when the diagnostics are switched off (`server.diagnostics = false`).
     jobs: Option<Mutex<mpsc::Sender<Job>>>,
+    /// Episodes a computation uses at most (0: all).
+    max_episodes: usize,
 }
 
 /// What a stats answer says about a task's diagnostics.
@@ -59,6 +78,7 @@ pub struct DiagnosticsView {
     /// The task version the diagnostics belong to.
     pub version: Option<u64>,
     pub diagnostics: Option<Arc<Diagnostics>>,
+    pub sample: Option<(usize, usize)>,
 }
 
 impl DiagnosticsView {
@@ -85,16 +105,28 @@ impl DiagnosticsView {
             .unwrap_or(serde_json::Value::Null);
         stats["diagnostics_status"] = self.status.into();
         stats["diagnostics_version"] = self.version.into();
+        stats["diagnostics_sample"] = match self.sample {
+            Some((episodes, of)) => serde_json::json!({ "episodes": episodes, "of": of }),
+            None => serde_json::Value::Null,
+        };
     }
 }
 
 impl DiagnosticsCache {
-    /// Starts the worker, which corrects with `params` (the service's); none when `enabled`
-    /// is false.
-    pub fn start(params: Params, enabled: bool) -> std::io::Result<DiagnosticsCache> {
+    /// Starts the worker, which corrects with `params` (the service's) on at most
+    /// `max_episodes` episodes of a task (0: all); none when `enabled` is false.
+    pub fn start(
+        params: Params,
+        enabled: bool,
+        max_episodes: usize,
+    ) -> std::io::Result<DiagnosticsCache> {
         let states: States = Arc::default();
         if !enabled {
-            return Ok(DiagnosticsCache { states, jobs: None });
+            return Ok(DiagnosticsCache {
+                states,
+                jobs: None,
+                max_episodes,
+            });
         }
         let (tx, rx) = mpsc::channel::<Job>();
         let worker_states = Arc::clone(&states);
@@ -104,6 +136,7 @@ impl DiagnosticsCache {
         Ok(DiagnosticsCache {
             states,
             jobs: Some(Mutex::new(tx)),
+            max_episodes,
         })
     }
 
@@ -115,6 +148,7 @@ impl DiagnosticsCache {
                 status: "off",
                 version: None,
                 diagnostics: None,
+                sample: None,
             };
         };
         let mut states = self
@@ -122,22 +156,29 @@ impl DiagnosticsCache {
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
         let st = states.entry(task.task.clone()).or_default();
-        if let Some((v, d)) = &st.done {
-            if *v == task.version {
+        if let Some(d) = &st.done {
+            if d.version == task.version {
                 return DiagnosticsView {
                     status: "current",
-                    version: Some(*v),
-                    diagnostics: Some(Arc::clone(d)),
+                    version: Some(d.version),
+                    diagnostics: Some(Arc::clone(&d.diagnostics)),
+                    sample: d.sample,
                 };
             }
         }
         if st.requested != Some(task.version) {
             let mut entries: Vec<_> = task.labels.values().collect();
             entries.sort_by_key(|e| e.seq);
+            let all = entries.len();
+            let picked = sample_evenly(all, self.max_episodes);
             let job = Job {
                 task: task.task.clone(),
                 version: task.version,
-                episodes: entries.iter().map(|e| Arc::clone(&e.episode)).collect(),
+                episodes: picked
+                    .iter()
+                    .map(|&i| Arc::clone(&entries[i].episode))
+                    .collect(),
+                sampled_from: (picked.len() < all).then_some(all),
             };
             let sent = jobs.lock().map(|tx| tx.send(job).is_ok()).unwrap_or(false);
             if sent {
@@ -152,10 +193,23 @@ impl DiagnosticsCache {
             } else {
                 "pending"
             },
-            version: st.done.as_ref().map(|(v, _)| *v),
-            diagnostics: st.done.as_ref().map(|(_, d)| Arc::clone(d)),
+            version: st.done.as_ref().map(|d| d.version),
+            diagnostics: st.done.as_ref().map(|d| Arc::clone(&d.diagnostics)),
+            sample: st.done.as_ref().and_then(|d| d.sample),
         }
     }
+}
+
+/// Positions `0..n` to use when at most `max` may be (0: all): evenly spaced, the first and
+/// the last included.
+pub fn sample_evenly(n: usize, max: usize) -> Vec<usize> {
+    if max == 0 || n <= max {
+        return (0..n).collect();
+    }
+    if max == 1 {
+        return vec![0];
+    }
+    (0..max).map(|i| i * (n - 1) / (max - 1)).collect()
 }
 
 /// Runs queued jobs one at a time, newest per task first-come; ends when the cache is dropped.
@@ -191,8 +245,16 @@ fn worker(rx: &mpsc::Receiver<Job>, states: &States, params: &Params) {
                 .lock()
                 .unwrap_or_else(std::sync::PoisonError::into_inner);
             let st = states.entry(job.task).or_default();
-            if st.done.as_ref().is_none_or(|(v, _)| *v < job.version) {
-                st.done = Some((job.version, Arc::new(d)));
+            if st
+                .done
+                .as_ref()
+                .is_none_or(|done| done.version < job.version)
+            {
+                st.done = Some(Done {
+                    version: job.version,
+                    diagnostics: Arc::new(d),
+                    sample: job.sampled_from.map(|of| (job.episodes.len(), of)),
+                });
             }
         }
     }

@@ -199,6 +199,7 @@ pub async fn serve(
         diagnostics: diagnostics::DiagnosticsCache::start(
             config.engine.params(),
             config.server.diagnostics,
+            config.server.diagnostics_max_episodes,
         )?,
         data_dir: config.server.data_dir.clone(),
         engine: config.engine.kind.clone(),
