@@ -335,14 +335,25 @@ fn check(
                 ));
             }
         }
-        let bad_slot = file
-            .kept
+        // Each representative must lie in an episode live at the checkpoint, at one of its
+        // frames (when the store still holds it; else it is dropped at restore).
+        let frames_of: Vec<Option<Option<usize>>> = file
+            .seqs
             .iter()
-            .flatten()
-            .flatten()
-            .any(|k| k.slot as usize >= slots);
-        if bad_slot {
-            return Err(format!("{}: a representative in an unknown slot", t.task));
+            .map(|seq| seq.map(|s| by_seq.get(&s).map(|e| e.episode.len())))
+            .collect();
+        let bad =
+            file.kept
+                .iter()
+                .flatten()
+                .flatten()
+                .any(|k| match frames_of.get(k.slot as usize) {
+                    None | Some(None) => true,
+                    Some(Some(Some(n))) => k.k as usize >= *n,
+                    Some(Some(None)) => false,
+                });
+        if bad {
+            return Err(format!("{}: a representative in an unknown frame", t.task));
         }
         if let Some(ix) = &file.index {
             let unknown = ix.live.len() > slots

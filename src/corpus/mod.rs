@@ -728,22 +728,33 @@ impl Member {
     }
 }
 
-/// A kept representative of a frame, as the labels read it.
+/// A kept representative of a frame, as the labels read it: 16 bytes (at 10^4 episodes
+/// there are ~7·10^7 of them); its time label is read from its episode's.
 #[derive(Debug, Clone, Copy, Serialize, serde::Deserialize)]
 struct Kept {
     sim: f64,
-    /// Time label of the representative frame.
-    g: f64,
     /// The episode it lies in.
     slot: Slot,
+    /// Its stored frame index there.
+    k: u32,
 }
 
 /// Inserts `e` into a list sorted by similarity descending, then ingest order: `e`'s episode
 /// is the newest in the list (episodes are added in ingest order), so it goes after every
-/// entry at least as similar — the order `matches::used_matches` sorts into.
-fn insert_kept(list: &mut Vec<Kept>, e: Kept) {
+/// entry at least as similar — the order `matches::used_matches` sorts into. With a cap the
+/// list is kept to `cap` entries and its allocation to `cap + 1` (growth by doubling would
+/// leave most full lists with a third of their memory unused).
+fn insert_kept(list: &mut Vec<Kept>, e: Kept, cap: Option<usize>) {
     let at = list.partition_point(|x| x.sim.total_cmp(&e.sim) != std::cmp::Ordering::Less);
+    if let Some(c) = cap {
+        if list.len() == list.capacity() {
+            list.reserve_exact((c + 1).saturating_sub(list.len()).max(1));
+        }
+    }
     list.insert(at, e);
+    if let Some(c) = cap {
+        list.truncate(c);
+    }
 }
 
 /// One task's state in the writer.
@@ -1155,15 +1166,15 @@ impl Writer {
         // ingest order, then stably sorted by similarity so that ties keep that order.
         let mut own: Vec<Vec<Kept>> = vec![Vec::new(); n];
         for (&a, pair) in earlier.iter().zip(&pairs) {
-            let Some(ma) = ts.members[a as usize].as_ref() else {
+            if ts.members[a as usize].is_none() {
                 continue;
-            };
+            }
             for (list, rep) in own.iter_mut().zip(&pair.b_in_a) {
                 if let Some(r) = rep {
                     list.push(Kept {
                         sim: r.sim,
-                        g: ma.g[r.k as usize],
                         slot: a,
+                        k: r.k,
                     });
                 }
             }
@@ -1172,6 +1183,7 @@ impl Writer {
             list.sort_by(|x, y| y.sim.total_cmp(&x.sim));
             if let Some(c) = cap {
                 list.truncate(c);
+                list.shrink_to(c + 1);
             }
         }
         // Each earlier frame with a representative in the new episode gains it at its place.
@@ -1186,7 +1198,6 @@ impl Writer {
             .enumerate()
             .filter_map(|(s, f)| pair_of[s].map(|p| (s as Slot, f, p)))
             .collect();
-        let g_new = g;
         let apply = |part: &mut [(Slot, &mut Vec<Vec<Kept>>, &PairMatches)]| {
             part.iter_mut()
                 .map(|(a, frames, pair)| {
@@ -1204,13 +1215,11 @@ impl Writer {
                                 list,
                                 Kept {
                                     sim: r.sim,
-                                    g: g_new[r.k as usize],
                                     slot,
+                                    k: r.k,
                                 },
+                                cap,
                             );
-                            if let Some(c) = cap {
-                                list.truncate(c);
-                            }
                             changed.push(k as u32);
                         }
                     }
@@ -1383,6 +1392,17 @@ fn match_against(
     out.into_iter().map(Option::unwrap_or_default).collect()
 }
 
+/// The time label of a kept representative. Lists never hold a deleted episode's entries
+/// ([`TaskState::forget`] removes them), so the member is there.
+fn time_label(members: &[Option<Member>], e: &Kept) -> f64 {
+    members
+        .get(e.slot as usize)
+        .and_then(Option::as_ref)
+        .and_then(|m| m.g.get(e.k as usize))
+        .copied()
+        .unwrap_or(f64::NAN)
+}
+
 /// A frame's recomputed labels.
 struct FrameUpdate {
     k: u32,
@@ -1429,7 +1449,11 @@ fn relabel(
                     let corrected = if n == 0 {
                         own[k as usize]
                     } else {
-                        list[..n].iter().map(|e| e.g).sum::<f64>() / n as f64
+                        list[..n]
+                            .iter()
+                            .map(|e| time_label(members, e))
+                            .sum::<f64>()
+                            / n as f64
                     };
                     FrameUpdate {
                         k,
