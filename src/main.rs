@@ -1126,7 +1126,7 @@ struct ExportArgs {
     task: Option<String>,
     /// The corpus version to export (default: the latest). The same version gives the same
     /// bytes whenever it is exported: its episodes are those live at that version, their
-    /// labels recomputed by the exact engine with the parameters recorded then.
+    /// labels recomputed with the parameters and engine recorded then.
     #[arg(long)]
     version: Option<u64>,
     /// A JSON object mapping episode ids to LeRobot episode indices (`{"id": 17}` or

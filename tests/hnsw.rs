@@ -471,7 +471,11 @@ fn periodic_checkpoints_bound_what_a_crash_replays() {
         .filter(|e| e.path().is_dir())
         .map(|e| e.file_name().to_string_lossy().to_string())
         .collect();
-    assert_eq!(older, vec!["v000000000020".to_string()], "superseded ones removed");
+    assert_eq!(
+        older,
+        vec!["v000000000020".to_string()],
+        "superseded ones removed"
+    );
     let ids: Vec<String> = all[..22].iter().map(|r| r.episode_id.clone()).collect();
     server.kill9();
     let mark = server_log_len(tmp.path());
@@ -485,4 +489,66 @@ fn periodic_checkpoints_bound_what_a_crash_replays() {
     want.sort();
     assert_eq!(listed, want);
     assert_eq!(engine_of(&server), "hnsw");
+}
+
+/// An export of a past version of an hnsw task recomputes its labels with the hnsw engine and
+/// the graph settings recorded with its stats: the labels the service published then (not
+/// exact's, which differ, and which at 10^4 episodes would take hours).
+#[test]
+fn exports_of_past_hnsw_versions_recompute_what_was_served() {
+    let tmp = tempdir();
+    let cfg = tmp.path().join("urvc.toml");
+    std::fs::write(&cfg, SERVE_CONFIG).expect("config");
+    let cfg_arg = cfg.to_string_lossy().to_string();
+    let server = Server::start(tmp.path(), &[], &["--config", &cfg_arg]);
+    let all = serve_corpus();
+    for r in &all[..30] {
+        let (s, v) = server.post_one(r);
+        assert_eq!(s, 201, "{v}");
+    }
+    assert_eq!(engine_of(&server), "hnsw");
+    let v30 = server.version();
+    let served: Vec<_> = all[..30]
+        .iter()
+        .map(|r| server.labels(&r.episode_id))
+        .collect();
+    for r in &all[30..33] {
+        let (s, v) = server.post_one(r);
+        assert_eq!(s, 201, "{v}");
+    }
+    let out = tmp.path().join("v30.jsonl");
+    let st = std::process::Command::new(BIN)
+        .args(["export", "--format", "jsonl", "--data-dir"])
+        .arg(tmp.path().join("data"))
+        .args(["--version", &v30.to_string(), "--output"])
+        .arg(&out)
+        .output()
+        .expect("run urvc export");
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let text = std::fs::read_to_string(&out).expect("export");
+    let exported: Vec<urvc::model::Labels> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("labels line"))
+        .collect();
+    assert_eq!(exported.len(), 30);
+    let mut differs_from_exact = false;
+    let exact = batch_labels(
+        tmp.path(),
+        &all[..30].iter().collect::<Vec<_>>(),
+        &["--top-m", "4"],
+    );
+    for (e, s) in exported.iter().zip(&served) {
+        assert_eq!(e.episode_id, s.episode_id);
+        assert_eq!(e.corrected, s.corrected, "{}", e.episode_id);
+        assert_eq!(e.positive, s.positive, "{}", e.episode_id);
+        differs_from_exact |= exact[&e.episode_id].corrected != e.corrected;
+    }
+    assert!(
+        differs_from_exact,
+        "on this corpus hnsw and exact differ, so the test tells them apart"
+    );
 }

@@ -194,9 +194,10 @@ async fn get_export(State(s): Shared, q: QueryResult<ExportQuery>) -> Result<Res
         })?
         .parse()?;
     let latest = s.corpus.latest();
-    // Exports are exact-engine labels, so that a version gives the same file whether it is
-    // still in memory or recomputed from the store; another engine's served labels are not
-    // exported from memory.
+    // An export is the store's recompute (exact, or the deterministic batch hnsw engine), so
+    // that a version gives the same file whenever it is asked for; the exact engine's served
+    // labels are that recompute, the hnsw engine's may not be (after restarts or deletions),
+    // so they are not exported from memory.
     let exact = s.engine == "exact";
     let source = match q.version {
         _ if !exact => match q.version {

@@ -1310,8 +1310,13 @@ impl Writer {
                     tasks.remove(name);
                 }
                 Some(ts) => {
-                    let snap =
+                    let mut snap =
                         relabel(name, ts, &self.opts.params, self.version, self.opts.threads);
+                    if let (Some(ix), EngineMode::Hnsw { switch_frames, .. }) =
+                        (snap.stats.index.as_mut(), self.opts.engine)
+                    {
+                        ix.switch_frames = Some(switch_frames);
+                    }
                     if let Ok(json) = serde_json::to_string(&snap.stats) {
                         // Derived data: a failure here loses one history row, not an episode.
                         if let Err(e) = self.store.record_stats(name, self.version, &json) {

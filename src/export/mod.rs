@@ -1,8 +1,9 @@
 //! Label exports for training pipelines, at a stated corpus version.
 //!
 //! - [`pinned`]: the corpus as it was at a version, read from the store (read-only) and
-//!   corrected again by the exact engine, so an export of version `V` is the same bytes
-//!   whenever it is made, however many ingests came after.
+//!   corrected again by the engine its stats recorded (exact, or hnsw with the recorded graph
+//!   settings; both deterministic), so an export of version `V` is the same bytes whenever it
+//!   is made, however many ingests came after.
 //! - [`lerobot`]: the LeRobot progress sidecar (one parquet file).
 //! - [`openpi`]: the openpi / χ0 prompt form (`meta/tasks.jsonl` + per-episode `task_index`
 //!   parquet in LeRobot's layout).

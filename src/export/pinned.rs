@@ -20,7 +20,7 @@ use std::path::{Path, PathBuf};
 use rusqlite::{params, Connection, OpenFlags, OptionalExtension};
 
 use super::{ExportCorpus, ExportEpisode, ExportError, ExportTask};
-use crate::correct::{correct_task, RunOptions};
+use crate::correct::{correct_task, Engine, RunOptions};
 use crate::model::{Episode, Params};
 use crate::store::{decode_episode, Row, EPISODE_COLUMNS};
 
@@ -71,7 +71,8 @@ impl StoreAtRest {
     }
 
     /// The corpus at `version` (default the latest), of `task` only when given, corrected
-    /// again by the exact engine on up to `threads` threads (the labels do not depend on it).
+    /// again by the engine each task's stats recorded, on up to `threads` threads (the labels
+    /// do not depend on it).
     pub fn corpus_at(
         &mut self,
         version: Option<u64>,
@@ -113,7 +114,7 @@ impl StoreAtRest {
                 return Err(ExportError::UnknownTask(t.to_string()));
             }
         }
-        let mut params_of: HashMap<String, Params> = HashMap::new();
+        let mut params_of: HashMap<String, (Params, Engine)> = HashMap::new();
         for r in &rows {
             if params_of.contains_key(&r.task) {
                 continue;
@@ -127,14 +128,15 @@ impl StoreAtRest {
                 )
                 .optional()
                 .map_err(err)?;
+            let stats = stats.and_then(|s| serde_json::from_str::<serde_json::Value>(&s).ok());
             let params = stats
-                .and_then(|s| serde_json::from_str::<serde_json::Value>(&s).ok())
+                .as_ref()
                 .and_then(|s| serde_json::from_value::<Params>(s.get("params")?.clone()).ok())
                 .ok_or_else(|| ExportError::NoParams {
                     task: r.task.clone(),
                     version: v,
                 })?;
-            params_of.insert(r.task.clone(), params);
+            params_of.insert(r.task.clone(), (params, engine_of(stats.as_ref())));
         }
         drop(tx);
         let mut files: HashMap<u32, File> = HashMap::new();
@@ -150,12 +152,13 @@ impl StoreAtRest {
             by_task.entry(e.task.as_str()).or_default().push(e);
         }
         for (name, eps) in by_task {
-            let params = params_of[name];
+            let (params, engine) = params_of[name];
             let result = correct_task(
                 name,
                 &eps,
                 &params,
                 RunOptions {
+                    engine,
                     corpus_version: v,
                     threads,
                     ..RunOptions::default()
@@ -217,5 +220,33 @@ impl StoreAtRest {
             .map_err(|e| bad(&format!("reading its vectors: {e}")))?;
         let episode = decode_episode(&row, &bytes).map_err(bad)?;
         Ok(episode)
+    }
+}
+
+/// The engine a task's recorded stats say its labels came from: `hnsw`, with the graph
+/// settings and switch size recorded with it, or else exact. The hnsw engine is
+/// deterministic given the episodes in ingest order, so this recomputes the labels the
+/// service published, unless it restarted or deleted episodes in between (those change which
+/// pairs its graphs nominate, within the agreement bound).
+fn engine_of(stats: Option<&serde_json::Value>) -> Engine {
+    let Some(s) = stats else {
+        return Engine::Exact;
+    };
+    if s.get("engine").and_then(|e| e.as_str()) != Some("hnsw") {
+        return Engine::Exact;
+    }
+    let ix = s.get("index");
+    let params = ix
+        .and_then(|i| i.get("params"))
+        .and_then(|p| serde_json::from_value::<crate::index::IndexParams>(p.clone()).ok());
+    let switch = ix
+        .and_then(|i| i.get("switch_frames"))
+        .and_then(|f| f.as_u64());
+    match (params, switch) {
+        (Some(index), Some(switch_frames)) => Engine::Hnsw {
+            index,
+            switch_frames: switch_frames as usize,
+        },
+        _ => Engine::Exact,
     }
 }

@@ -226,6 +226,13 @@ pub struct IndexStats {
     /// Bands rebuilt since start: after deletions, or from the store when a checkpointed
     /// graph could not be loaded.
     pub bands_rebuilt: usize,
+    /// The settings the graphs run with, and the task size the engine switched at: what an
+    /// export of a past version needs to recompute these labels the same way. Absent from
+    /// stats recorded before they were added.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub params: Option<IndexParams>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub switch_frames: Option<usize>,
 }
 
 impl TaskIndex {
@@ -257,6 +264,8 @@ impl TaskIndex {
             live_episodes: self.live_count,
             bands_loaded: self.bands_loaded,
             bands_rebuilt: self.rebuilds,
+            params: Some(self.params),
+            switch_frames: None,
         }
     }
 
