@@ -542,33 +542,110 @@ fn oversized_headers_and_bodies_are_refused_cleanly() {
     assert_unchanged(&server, &before, "oversized bodies");
 }
 
-#[test]
-fn hundreds_of_concurrent_connections_are_all_answered() {
-    let dir = tempdir();
-    let (server, before) = fault_server(dir.path());
-    let n = 256;
-    // Open them all first, so they are concurrent, then send and read.
-    let mut conns: Vec<TcpStream> = (0..n)
-        .map(|_| TcpStream::connect(addr(&server)).expect("connect"))
-        .collect();
-    for (i, c) in conns.iter_mut().enumerate() {
-        c.set_read_timeout(Some(Duration::from_secs(60))).ok();
-        let path = if i % 2 == 0 {
-            "/healthz"
-        } else {
-            "/v1/episodes?limit=1"
+/// Raises this process's soft open-file limit to its hard limit (the test holds a thousand
+/// client sockets; many systems default to a soft limit of 1024) and returns it.
+fn raise_open_file_limit() -> u64 {
+    let mut lim = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: getrlimit writes one `rlimit` into the valid, exclusively borrowed `lim`.
+    assert_eq!(unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) }, 0);
+    let target = lim.rlim_max.min(1 << 20);
+    if lim.rlim_cur < target {
+        let raised = libc::rlimit {
+            rlim_cur: target,
+            rlim_max: lim.rlim_max,
         };
-        c.write_all(
-            format!("GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").as_bytes(),
-        )
-        .expect("write");
+        // SAFETY: setrlimit only reads the valid `raised`.
+        if unsafe { libc::setrlimit(libc::RLIMIT_NOFILE, &raised) } == 0 {
+            return target;
+        }
     }
-    for (i, c) in conns.iter_mut().enumerate() {
-        let answer = read_all(c);
-        assert_eq!(status_of(&answer), 200, "connection {i}: {answer:.200}");
+    lim.rlim_cur
+}
+
+/// Reads one HTTP/1.1 answer with a `Content-Length` (the service sends lengths) from a
+/// kept-alive connection: its status and body.
+fn read_answer(s: &mut TcpStream) -> (u16, String) {
+    let mut head = Vec::new();
+    let mut byte = [0u8; 1];
+    while !head.ends_with(b"\r\n\r\n") {
+        match s.read(&mut byte) {
+            Ok(1) => head.push(byte[0]),
+            _ => return (0, String::from_utf8_lossy(&head).into_owned()),
+        }
+    }
+    let head = String::from_utf8_lossy(&head).into_owned();
+    let len: usize = head
+        .lines()
+        .find_map(|l| {
+            let (k, v) = l.split_once(':')?;
+            k.eq_ignore_ascii_case("content-length")
+                .then(|| v.trim().parse().ok())
+                .flatten()
+        })
+        .unwrap_or(0);
+    let mut body = vec![0u8; len];
+    if s.read_exact(&mut body).is_err() {
+        return (0, head);
+    }
+    (status_of(&head), String::from_utf8_lossy(&body).into_owned())
+}
+
+#[test]
+fn a_thousand_concurrent_connections_are_all_answered() {
+    let n: usize = 1000;
+    let limit = raise_open_file_limit();
+    assert!(
+        limit >= n as u64 + 64,
+        "this process may open only {limit} files: raise the hard limit (ulimit -Hn) above {n}"
+    );
+    let dir = tempdir();
+    // The server starts with a soft limit far below n, as under a default systemd or shell
+    // limit: it must raise its own, or the connections past it would never be accepted.
+    let server = Server::start_via(
+        dir.path(),
+        &[],
+        &[],
+        &["sh", "-c", "ulimit -S -n 256 && exec \"$0\" \"$@\""],
+    );
+    let corpus = small_corpus(11);
+    let refs: Vec<_> = corpus.iter().take(4).collect();
+    let (s, v) = server.post_ndjson(&refs);
+    assert_eq!(s, 201, "{v}");
+    let before = state(&server);
+    // Open them all first, so they are concurrent; each is kept alive and asked twice, so
+    // all n are open at the server at once.
+    let mut conns: Vec<TcpStream> = (0..n)
+        .map(|i| {
+            TcpStream::connect(addr(&server)).unwrap_or_else(|e| panic!("connect {i}: {e}"))
+        })
+        .collect();
+    for round in 0..2 {
+        for (i, c) in conns.iter_mut().enumerate() {
+            c.set_read_timeout(Some(Duration::from_secs(60))).ok();
+            let path = if i % 2 == 0 {
+                "/healthz"
+            } else {
+                "/v1/episodes?limit=1"
+            };
+            c.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").as_bytes())
+                .unwrap_or_else(|e| panic!("round {round}, connection {i}: {e}"));
+        }
+        for (i, c) in conns.iter_mut().enumerate() {
+            let (status, body) = read_answer(c);
+            assert_eq!(status, 200, "round {round}, connection {i}: {body:.200}");
+            let v: Value = serde_json::from_str(&body).expect("JSON body");
+            if i % 2 == 0 {
+                assert_eq!(v["corpus_version"], before.1, "connection {i}: {v}");
+            } else {
+                assert_eq!(v["episodes"][0]["episode_id"], before.0[0].as_str());
+            }
+        }
     }
     drop(conns);
-    assert_unchanged(&server, &before, "256 connections");
+    assert_unchanged(&server, &before, "1,000 connections");
 }
 
 #[test]

@@ -8,6 +8,7 @@ use axum::Json;
 
 use crate::corpus::CorpusError;
 use crate::model::{InputError, InputErrorKind};
+use crate::store::StoreError;
 
 /// A refused or failed request.
 #[derive(Debug, Clone)]
@@ -70,15 +71,45 @@ impl From<CorpusError> for ApiError {
                 "shutting_down",
                 "the service is shutting down; retry against the restarted service",
             ),
-            CorpusError::Store(s) => {
-                tracing::error!("storage failure: {s}");
-                ApiError::new(
-                    StatusCode::INTERNAL_SERVER_ERROR,
-                    "storage_failed",
-                    format!("{s}; nothing of this request was acknowledged"),
-                )
-            }
+            CorpusError::Store(s) => s.into(),
         }
+    }
+}
+
+impl From<StoreError> for ApiError {
+    /// A full disk (or quota) is 507 `storage_full`, which the client can act on by freeing
+    /// space and retrying; any other storage failure is the server's own, 500. Either way the
+    /// store refused the whole request (vectors are fsynced before the one transaction that
+    /// makes an episode visible), so nothing of it was stored.
+    fn from(s: StoreError) -> Self {
+        if is_storage_full(&s) {
+            tracing::error!("storage full: {s}");
+            return ApiError::new(
+                StatusCode::INSUFFICIENT_STORAGE,
+                "storage_full",
+                format!(
+                    "the disk holding the data directory is full ({s}); nothing of this request was stored — free space on it and retry"
+                ),
+            );
+        }
+        tracing::error!("storage failure: {s}");
+        ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "storage_failed",
+            format!("{s}; nothing of this request was acknowledged"),
+        )
+    }
+}
+
+/// Whether a store error means the file system ran out of space or quota: `ENOSPC` /
+/// `EDQUOT` from a file write, or SQLite's `SQLITE_FULL` (its own mapping of the same).
+pub fn is_storage_full(e: &StoreError) -> bool {
+    match e {
+        StoreError::Io { source, .. } => {
+            matches!(source.raw_os_error(), Some(libc::ENOSPC | libc::EDQUOT))
+        }
+        StoreError::Sql(q) => q.sqlite_error_code() == Some(rusqlite::ErrorCode::DiskFull),
+        _ => false,
     }
 }
 

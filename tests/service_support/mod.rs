@@ -33,6 +33,17 @@ fn free_port() -> u16 {
 impl Server {
     /// Starts a server on `dir` with extra environment and flags; waits until it answers.
     pub fn start(dir: &Path, env: &[(&str, &str)], args: &[&str]) -> Server {
+        Server::start_via(dir, env, args, &[])
+    }
+
+    /// [`Server::start`] through a `launcher` command that ends by exec'ing its arguments
+    /// (e.g. `sh -c 'ulimit -S -n 256 && exec "$0" "$@"'`), so the child is the server itself.
+    pub fn start_via(
+        dir: &Path,
+        env: &[(&str, &str)],
+        args: &[&str],
+        launcher: &[&str],
+    ) -> Server {
         let port = free_port();
         let listen = format!("127.0.0.1:{port}");
         let log = std::fs::OpenOptions::new()
@@ -40,7 +51,14 @@ impl Server {
             .append(true)
             .open(dir.join("server.log"))
             .expect("server log");
-        let mut cmd = Command::new(BIN);
+        let mut cmd = match launcher.split_first() {
+            Some((program, rest)) => {
+                let mut c = Command::new(program);
+                c.args(rest).arg(BIN);
+                c
+            }
+            None => Command::new(BIN),
+        };
         cmd.args(["serve", "--listen", &listen, "--data-dir"])
             .arg(dir.join("data"))
             .args(args)
