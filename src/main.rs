@@ -1048,7 +1048,10 @@ fn raise_open_file_limit() {
     };
     // SAFETY: getrlimit writes one `rlimit` into the valid, exclusively borrowed `lim`.
     if unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) } != 0 {
-        tracing::warn!("cannot read the open-file limit: {}", io::Error::last_os_error());
+        tracing::warn!(
+            "cannot read the open-file limit: {}",
+            io::Error::last_os_error()
+        );
         return;
     }
     // Linux refuses more than fs.nr_open (default 2^20) even when the hard limit is infinite.
