@@ -590,7 +590,10 @@ fn read_answer(s: &mut TcpStream) -> (u16, String) {
     if s.read_exact(&mut body).is_err() {
         return (0, head);
     }
-    (status_of(&head), String::from_utf8_lossy(&body).into_owned())
+    (
+        status_of(&head),
+        String::from_utf8_lossy(&body).into_owned(),
+    )
 }
 
 #[test]
@@ -618,9 +621,7 @@ fn a_thousand_concurrent_connections_are_all_answered() {
     // Open them all first, so they are concurrent; each is kept alive and asked twice, so
     // all n are open at the server at once.
     let mut conns: Vec<TcpStream> = (0..n)
-        .map(|i| {
-            TcpStream::connect(addr(&server)).unwrap_or_else(|e| panic!("connect {i}: {e}"))
-        })
+        .map(|i| TcpStream::connect(addr(&server)).unwrap_or_else(|e| panic!("connect {i}: {e}")))
         .collect();
     for round in 0..2 {
         for (i, c) in conns.iter_mut().enumerate() {

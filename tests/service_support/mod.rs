@@ -38,12 +38,7 @@ impl Server {
 
     /// [`Server::start`] through a `launcher` command that ends by exec'ing its arguments
     /// (e.g. `sh -c 'ulimit -S -n 256 && exec "$0" "$@"'`), so the child is the server itself.
-    pub fn start_via(
-        dir: &Path,
-        env: &[(&str, &str)],
-        args: &[&str],
-        launcher: &[&str],
-    ) -> Server {
+    pub fn start_via(dir: &Path, env: &[(&str, &str)], args: &[&str], launcher: &[&str]) -> Server {
         let port = free_port();
         let listen = format!("127.0.0.1:{port}");
         let log = std::fs::OpenOptions::new()
