@@ -175,7 +175,10 @@ fn a_full_disk_answers_507_stores_nothing_partial_and_ingest_resumes_once_space_
         order.len(),
         refused.len()
     );
-    assert!(order.len() > 4, "nothing fitted in the slack: make it larger");
+    assert!(
+        order.len() > 4,
+        "nothing fitted in the slack: make it larger"
+    );
     // The same, where the database rather than the vector segment runs out: a little space
     // back, and episodes whose vectors are tiny but whose `meta` is large (SQLITE_FULL).
     let mut wordy = episodes(40, 3, 2, 22);
@@ -189,7 +192,8 @@ fn a_full_disk_answers_507_stores_nothing_partial_and_ingest_resumes_once_space_
             .open(&filler)
             .expect("filler");
         let len = f.metadata().expect("filler size").len();
-        f.set_len(len.saturating_sub(96 * 1024)).expect("trim filler");
+        f.set_len(len.saturating_sub(96 * 1024))
+            .expect("trim filler");
     }
     let mut database_full = 0;
     for r in &wordy {
@@ -223,16 +227,27 @@ fn a_full_disk_answers_507_stores_nothing_partial_and_ingest_resumes_once_space_
     // The server still answers, holds exactly what it acknowledged, and serves batch labels.
     assert_eq!(server.get("/healthz").0, 200);
     assert_server_matches_batch(&server, tmp.path(), &all, &order, &[]);
-    // A crash on the full disk, then space comes back: the restart finds the same corpus
-    // (the orphan vector bytes of the refused requests are trimmed), whole.
+    // Space comes back (the filler is deleted): the same server takes the refused episodes.
+    std::fs::remove_file(&filler).expect("remove filler");
+    let (now, later) = refused.split_at(refused.len() / 2);
+    for r in now {
+        let (s, v) = server.post_one(r);
+        assert_eq!(s, 201, "{} after space came back: {v}", r.episode_id);
+        order.push(r.episode_id.clone());
+    }
+    assert_server_matches_batch(&server, tmp.path(), &all, &order, &[]);
+    // Full again, and a crash on the full disk; space comes back and the restart finds the
+    // same corpus (the orphan vector bytes of the refused requests trimmed), whole.
+    fill_leaving(&filler, 0);
+    let (s, v) = server.post_one(later[0]);
+    assert_storage_full(s, &v, "POST on a disk filled again");
     server.kill9();
     std::fs::remove_file(&filler).expect("remove filler");
     let server = Server::start(tmp.path(), &[], &[]);
     assert_server_matches_batch(&server, tmp.path(), &all, &order, &[]);
-    // Ingest resumes: the refused episodes go in now.
-    for r in &refused {
+    for r in later {
         let (s, v) = server.post_one(r);
-        assert_eq!(s, 201, "{} after space came back: {v}", r.episode_id);
+        assert_eq!(s, 201, "{} after the restart: {v}", r.episode_id);
         order.push(r.episode_id.clone());
     }
     assert_server_matches_batch(&server, tmp.path(), &all, &order, &[]);
@@ -294,7 +309,11 @@ fn a_read_only_data_dir_is_a_clear_startup_error() {
             "{err}"
         );
     }
-    assert_eq!(listing(&data), before, "the read-only directory was changed");
+    assert_eq!(
+        listing(&data),
+        before,
+        "the read-only directory was changed"
+    );
     // Read-write again, the same store serves the same corpus.
     mount.remount("rw").expect("remount read-write");
     let server = Server::start(tmp.path(), &[], &[]);
@@ -430,7 +449,12 @@ fn deleter(base: String, all: Arc<Vec<EpisodeRecord>>, ledger: Arc<Mutex<Ledger>
 
 /// After a restart: checks the stored corpus against the ledger, resolves the in-flight
 /// requests from what is stored, and returns the stored ids in ingest order.
-fn reconcile(server: &Server, all: &[EpisodeRecord], ledger: &mut Ledger, cycle: usize) -> Vec<String> {
+fn reconcile(
+    server: &Server,
+    all: &[EpisodeRecord],
+    ledger: &mut Ledger,
+    cycle: usize,
+) -> Vec<String> {
     let present = server.list();
     let index: HashMap<&str, usize> = all
         .iter()
@@ -445,7 +469,11 @@ fn reconcile(server: &Server, all: &[EpisodeRecord], ledger: &mut Ledger, cycle:
                 .unwrap_or_else(|| panic!("cycle {cycle}: unknown episode {id} stored"))
         })
         .collect();
-    assert_eq!(stored.len(), present.len(), "cycle {cycle}: an id listed twice");
+    assert_eq!(
+        stored.len(),
+        present.len(),
+        "cycle {cycle}: an id listed twice"
+    );
     // A request cut off by the kill is stored whole or not at all.
     let mut requests: HashMap<u64, (usize, usize)> = HashMap::new();
     for (i, fate) in ledger.fate.iter().enumerate() {
@@ -470,7 +498,10 @@ fn reconcile(server: &Server, all: &[EpisodeRecord], ledger: &mut Ledger, cycle:
                 Fate::Live
             }
             Fate::Deleted => {
-                assert!(!here, "cycle {cycle}: deletion of {id} acknowledged, yet stored");
+                assert!(
+                    !here,
+                    "cycle {cycle}: deletion of {id} acknowledged, yet stored"
+                );
                 Fate::Deleted
             }
             Fate::Unsent => {
@@ -533,7 +564,9 @@ fn kill9_in_a_loop_under_concurrent_ingest_and_deletes_loses_nothing_acknowledge
         for k in 0..3 {
             let (base, all, ledger) = (server.base.clone(), Arc::clone(&all), Arc::clone(&ledger));
             let seed: u64 = rng.random();
-            threads.push(std::thread::spawn(move || poster(base, all, ledger, seed + k)));
+            threads.push(std::thread::spawn(move || {
+                poster(base, all, ledger, seed + k)
+            }));
         }
         {
             let (base, all, ledger) = (server.base.clone(), Arc::clone(&all), Arc::clone(&ledger));
@@ -560,5 +593,9 @@ fn kill9_in_a_loop_under_concurrent_ingest_and_deletes_loses_nothing_acknowledge
         l.tally.in_flight_deletes_applied,
         l.fate.iter().filter(|f| **f == Fate::Live).count(),
     );
-    assert!(l.tally.posts_acked > 0 && l.tally.deletes_acked > 0, "{:?}", l.tally);
+    assert!(
+        l.tally.posts_acked > 0 && l.tally.deletes_acked > 0,
+        "{:?}",
+        l.tally
+    );
 }
