@@ -285,12 +285,20 @@ fn soak_mixed_load_has_no_errors_and_flat_memory() {
         errors.extend(i.errors.iter().cloned());
     }
     eprintln!("soak: {total} requests, {} errors", errors.len());
-    assert!(errors.is_empty(), "error answers: {:?}", &errors[..errors.len().min(10)]);
+    assert!(
+        errors.is_empty(),
+        "error answers: {:?}",
+        &errors[..errors.len().min(10)]
+    );
     assert!(total > 0);
 
     // Memory is flat: the last full interval's peak stays within a generous bound of the
     // first's (the stored corpus is bounded by the clients, so growth is a leak).
-    let rss: Vec<u64> = intervals.iter().map(|i| i.rss_kib).filter(|&r| r > 0).collect();
+    let rss: Vec<u64> = intervals
+        .iter()
+        .map(|i| i.rss_kib)
+        .filter(|&r| r > 0)
+        .collect();
     assert!(rss.len() >= 2, "too few RSS samples: {rss:?}");
     let (first, last) = (rss[0], rss[rss.len() - 1]);
     assert!(
