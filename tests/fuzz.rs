@@ -664,3 +664,29 @@ fn mutated_mcap_recordings_never_panic() {
         })
         .expect("MCAP");
 }
+
+/// Found by the cargo-fuzz target `mcap` (fuzz/, bench/RESULTS.md): a mutated record length
+/// inside a chunk of a foxglove protobuf recording makes the mcap crate's linear reader
+/// reserve more than `isize::MAX` bytes (`capacity overflow`, a panic inside the crate). It
+/// must come out as a corrupt file, not a panic.
+#[test]
+fn mcap_with_a_record_length_past_isize_max_is_a_corrupt_file() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/fuzz/mcap_record_length_overflow.mcap");
+    let bytes = std::fs::read(&path).expect("the fuzz crash file");
+    let r = episode_from_mcap_bytes(
+        &bytes,
+        "crash",
+        &McapOptions::default(),
+        None,
+        urvc::ingest::mcap::McapHooks {
+            progress: &mut |_, _| {},
+            frame_image: None,
+            name: None,
+        },
+    );
+    assert!(
+        matches!(r, Err(urvc::ingest::IngestError::Corrupt { .. })),
+        "{r:?}"
+    );
+}
