@@ -690,3 +690,32 @@ fn mcap_with_a_record_length_past_isize_max_is_a_corrupt_file() {
         "{r:?}"
     );
 }
+
+/// Found by the cargo-fuzz target `mcap` after the one above: a mutated record length inside
+/// a zstd chunk just below `isize::MAX` makes the mcap crate's chunk reader (mcap 0.26
+/// `RawMessageStream`, which sets no record-length limit) ask the allocator for ~4 EB, and a
+/// failed allocation aborts the process: `catch_unwind` cannot turn it into an error, so one
+/// 48 KB upload would stop the server. Ignored until the reader bounds record lengths (the
+/// crate's sans-io `LinearReaderOptions::with_record_length_limit`); run it with `--ignored`.
+#[test]
+#[ignore = "aborts the process until src/ingest/mcap.rs bounds record lengths (bench/RESULTS.md)"]
+fn mcap_with_a_record_length_beyond_memory_is_a_corrupt_file() {
+    let path =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/fuzz/mcap_record_length_abort.mcap");
+    let bytes = std::fs::read(&path).expect("the fuzz crash file");
+    let r = episode_from_mcap_bytes(
+        &bytes,
+        "crash",
+        &McapOptions::default(),
+        None,
+        urvc::ingest::mcap::McapHooks {
+            progress: &mut |_, _| {},
+            frame_image: None,
+            name: None,
+        },
+    );
+    assert!(
+        matches!(r, Err(urvc::ingest::IngestError::Corrupt { .. })),
+        "{r:?}"
+    );
+}
