@@ -698,7 +698,6 @@ fn mcap_with_a_record_length_past_isize_max_is_a_corrupt_file() {
 /// 48 KB upload would stop the server. Ignored until the reader bounds record lengths (the
 /// crate's sans-io `LinearReaderOptions::with_record_length_limit`); run it with `--ignored`.
 #[test]
-#[ignore = "aborts the process until src/ingest/mcap.rs bounds record lengths (bench/RESULTS.md)"]
 fn mcap_with_a_record_length_beyond_memory_is_a_corrupt_file() {
     let path =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/fuzz/mcap_record_length_abort.mcap");

@@ -349,10 +349,9 @@ fn read_episode(
     let mut batch = Batch::new(encoder);
     let mut done = 0usize;
     let mut ordinals: HashMap<u16, usize> = HashMap::new();
-    let stream = mcap::read::RawMessageStream::new(buf).map_err(corrupt)?;
-    for message in stream {
+    for message in Messages::new(buf) {
         let message = message.map_err(corrupt)?;
-        let channel = message.header.channel_id;
+        let channel = message.channel.id;
         let Some(part) = chosen.iter().position(|t| t.channel_id == channel) else {
             continue;
         };
@@ -493,16 +492,13 @@ fn read_metadata(buf: &[u8]) -> Result<HashMap<String, String>, mcap::McapError>
 fn scan_topics(buf: &[u8]) -> Result<Vec<Topic>, mcap::McapError> {
     let mut topics: Vec<Topic> = Vec::new();
     let mut by_channel: HashMap<u16, usize> = HashMap::new();
-    let mut stream = mcap::read::RawMessageStream::new(buf)?;
-    while let Some(message) = stream.next() {
+    for message in Messages::new(buf) {
         let message = message?;
-        let id = message.header.channel_id;
+        let id = message.channel.id;
         let k = match by_channel.get(&id) {
             Some(&k) => k,
             None => {
-                let channel = stream
-                    .get_channel(id)
-                    .ok_or(mcap::McapError::UnknownChannel(message.header.sequence, id))?;
+                let channel = &message.channel;
                 let schema = channel
                     .schema
                     .as_ref()
@@ -520,9 +516,58 @@ fn scan_topics(buf: &[u8]) -> Result<Vec<Topic>, mcap::McapError> {
                 topics.len() - 1
             }
         };
-        topics[k].log_times.push(message.header.log_time);
+        topics[k].log_times.push(message.log_time);
     }
     Ok(topics)
+}
+
+/// The messages of an in-memory MCAP file in file order, linked to their channels.
+///
+/// Why not `mcap::read::RawMessageStream`: in mcap 0.26 it reads the records inside chunks
+/// with no bound on their length, so a chunk claiming a record of ~2^63 bytes makes it
+/// allocate that much and the process aborts (found by cargo-fuzz; an abort is not a panic,
+/// `catch_unwind` cannot stop it). The sans-io reader here takes a record length limit,
+/// which applies inside chunks too: a record or decompressed chunk longer than
+/// [`record_limit`] is a corrupt-file error.
+struct Messages<'a> {
+    buf: &'a [u8],
+    reader: mcap::sans_io::MessageReader,
+}
+
+/// The longest record (or decompressed chunk) a file of `len` bytes may hold: four times the
+/// file (compressed chunks expand), at least 1 MiB, at most 1 GiB.
+fn record_limit(len: usize) -> usize {
+    len.saturating_mul(4).clamp(1 << 20, 1 << 30)
+}
+
+impl<'a> Messages<'a> {
+    fn new(buf: &'a [u8]) -> Self {
+        let options = mcap::sans_io::LinearReaderOptions::default()
+            .with_record_length_limit(record_limit(buf.len()));
+        Messages {
+            buf,
+            reader: mcap::sans_io::MessageReader::new_with_options(options),
+        }
+    }
+}
+
+impl Iterator for Messages<'_> {
+    type Item = Result<mcap::Message<'static>, mcap::McapError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        loop {
+            match self.reader.next_event()? {
+                Ok(mcap::sans_io::MessageReadEvent::ReadRequest(need)) => {
+                    let len = need.min(self.buf.len());
+                    self.reader.insert(len).copy_from_slice(&self.buf[..len]);
+                    self.reader.notify_read(len);
+                    self.buf = &self.buf[len..];
+                }
+                Ok(mcap::sans_io::MessageReadEvent::Message(m)) => return Some(Ok(m)),
+                Err(e) => return Some(Err(e)),
+            }
+        }
+    }
 }
 
 /// Each message's (stream order) index among its topic's messages ranked by log time, stream
