@@ -50,6 +50,12 @@ pub struct ExactBenchReport {
     pub threaded_ratio: f64,
     /// Whether the threaded run gave bit-identical labels.
     pub threaded_labels_identical: bool,
+    /// The pair products' implementation that ran (`Avx512` or `Gemm`).
+    pub kernel: String,
+    /// The 1-thread ratio again, from the time the benchmarking thread spent on a CPU rather
+    /// than wall time (Linux; absent elsewhere): it does not move when other processes take
+    /// turns on the core, which wall time on a shared machine does.
+    pub cpu_ratio: Option<f64>,
     pub naive_episodes: usize,
     pub naive_seconds: f64,
     /// The naive loop's time scaled to the full corpus by the count of in-band pairs.
@@ -121,6 +127,31 @@ pub fn naive_correct(episodes: &[&Episode], params: &Params) -> Vec<Vec<f64>> {
     out
 }
 
+/// Seconds the calling thread has spent on a CPU, where the OS reports it
+/// (`/proc/thread-self/schedstat`, nanoseconds).
+fn thread_cpu_seconds() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: f64 = s.split_whitespace().next()?.parse().ok()?;
+    Some(ns / 1e9)
+}
+
+/// GFLOP/s of a plain faer GEMM `(m×k)·(k×n)`, repeated: by wall time, and (single-threaded
+/// only) by the calling thread's CPU time.
+fn plain_gemm_timed(m: usize, n: usize, k: usize, repeats: usize, par: Par) -> (f64, Option<f64>) {
+    let a = Mat::<f32>::from_fn(m, k, |i, j| ((i * 7 + j * 3) % 17) as f32 * 0.01);
+    let b = Mat::<f32>::from_fn(k, n, |i, j| ((i * 5 + j * 11) % 13) as f32 * 0.01);
+    let mut c = Mat::<f32>::zeros(m, n);
+    matmul(&mut c, Accum::Replace, &a, &b, 1.0f32, par); // warm-up
+    let (t, cpu) = (Instant::now(), thread_cpu_seconds());
+    for _ in 0..repeats {
+        matmul(&mut c, Accum::Replace, &a, &b, 1.0f32, par);
+    }
+    let secs = t.elapsed().as_secs_f64();
+    let cpu_secs = cpu.zip(thread_cpu_seconds()).map(|(a, b)| b - a);
+    let flops = 2.0 * (m * n * k) as f64 * repeats as f64;
+    (flops / secs / 1e9, cpu_secs.map(|c| flops / c / 1e9))
+}
+
 /// GFLOP/s of a plain single-threaded faer GEMM `(m×k)·(k×n)`, repeated.
 pub fn plain_gemm_gflops(m: usize, n: usize, k: usize, repeats: usize, par: Par) -> f64 {
     let a = Mat::<f32>::from_fn(m, k, |i, j| ((i * 7 + j * 3) % 17) as f32 * 0.01);
@@ -166,10 +197,18 @@ pub fn bench_exact(cfg: &ExactBenchConfig) -> ExactBenchReport {
         (t.elapsed().as_secs_f64(), r)
     };
 
-    let before = bracket(Par::Seq);
+    let before = plain_gemm_timed(m, n, k, repeats / 2, Par::Seq);
+    // One thread: the pairs are matched on this very thread, so its CPU time is theirs.
+    let cpu = thread_cpu_seconds();
     let (correction_seconds, res) = timed(RunOptions::default());
-    let gemm_gflops = (before + bracket(Par::Seq)) / 2.0;
+    let correction_cpu = cpu.zip(thread_cpu_seconds()).map(|(a, b)| b - a);
+    let after = plain_gemm_timed(m, n, k, repeats / 2, Par::Seq);
+    let gemm_gflops = (before.0 + after.0) / 2.0;
     let correction_gflops = flops / correction_seconds / 1e9;
+    let cpu_ratio = match (correction_cpu, before.1, after.1) {
+        (Some(c), Some(x), Some(y)) => Some(flops / c / 1e9 / ((x + y) / 2.0)),
+        _ => None,
+    };
 
     let par = Par::rayon(cfg.threads);
     let before = bracket(par);
@@ -212,6 +251,8 @@ pub fn bench_exact(cfg: &ExactBenchConfig) -> ExactBenchReport {
         gemm_threaded_gflops,
         threaded_ratio: threaded_gflops / gemm_threaded_gflops,
         threaded_labels_identical: same,
+        kernel: format!("{:?}", crate::correct::kernel::Kernel::detect()),
+        cpu_ratio,
         naive_episodes: sub.len(),
         naive_seconds,
         naive_scaled_seconds,

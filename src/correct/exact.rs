@@ -2,27 +2,20 @@
 //!
 //! Work is organised by *pairs of episodes*. For episodes `a` and `b` (frames of each sorted by
 //! time label, as they are stored), the in-band part of the similarity matrix `S = F_a F_bᵀ` is
-//! a diagonal band. It is computed in row tiles of `a`: each tile is multiplied (faer GEMM) only
-//! against the contiguous run of `b`'s frames that lies within `τ` of some row of the tile, so
-//! blocks further apart in time than `τ` are never multiplied. The finished pair matrix then
-//! serves both directions at once: a row maximum is frame `i ∈ a`'s representative in `b`, a
-//! column maximum is frame `j ∈ b`'s representative in `a`. Because a pair yields *final*
-//! representatives for both its episodes, no per-(frame, episode) accumulator is needed, and
-//! the same function is the incremental step: a new episode is matched against each stored one.
+//! a diagonal band; [`super::kernel`] computes it in small tiles that follow the band, so
+//! blocks further apart in time than `τ` are never multiplied, and folds each frame's best two
+//! in-band similarities as the tiles finish. One pass over the band serves both directions: a
+//! row's best is frame `i ∈ a`'s representative in `b`, a column's best is frame `j ∈ b`'s
+//! representative in `a`. Because a pair yields *final* representatives for both its episodes,
+//! no per-(frame, episode) accumulator is needed, and the same function is the incremental
+//! step: a new episode is matched against each stored one.
 //!
-//! Exactness: the GEMM runs in f32, whose rounding depends on blocking. To make labels
-//! independent of how the work was blocked (batch and incremental must agree), the f32 values
-//! only *nominate* candidates: every candidate within [`nomination_margin`] of the row's f32
-//! maximum is re-scored with a fixed-order f64 dot product, and the representative and the
-//! `ρ` test use that f64 score with SPEC's tie rules.
+//! Exactness: the products run in f32, whose rounding depends on the kernel. To make labels
+//! independent of it, the f32 values only *nominate* candidates: every candidate within
+//! [`nomination_margin`] of the row's f32 maximum is re-scored with a fixed-order f64 dot
+//! product, and the representative and the `ρ` test use that f64 score with SPEC's tie rules.
 
-use faer::linalg::matmul::matmul;
-use faer::{Accum, MatMut, MatRef, Par};
-
-/// Rows of `a` per GEMM tile. Measured with `urvc bench exact` (see bench/RESULTS.md).
-pub const ROW_TILE: usize = 48;
-/// Columns of `b` per GEMM call within a row tile.
-pub const COL_CHUNK: usize = 4096;
+use super::kernel::{band_products, Band, Kernel, Products};
 
 /// One episode as the engine sees it: unit-norm embeddings and time labels.
 #[derive(Debug, Clone, Copy)]
@@ -79,12 +72,24 @@ pub struct PairMatches {
 /// Reusable buffers for [`match_pair`].
 #[derive(Debug, Default)]
 pub struct PairScratch {
-    sims: Vec<f32>,
+    products: Products,
     lo: Vec<usize>,
     hi: Vec<usize>,
-    row_m1: Vec<f32>,
-    row_m2: Vec<f32>,
-    row_arg: Vec<u32>,
+    col_lo: Vec<usize>,
+    col_hi: Vec<usize>,
+    /// The products' implementation; detected on first use unless set.
+    kernel: Option<Kernel>,
+}
+
+impl PairScratch {
+    /// Scratch that computes the products with `kernel` (the portable one where the CPU lacks
+    /// what it needs), for comparing implementations.
+    pub fn with_kernel(kernel: Kernel) -> Self {
+        PairScratch {
+            kernel: Some(kernel),
+            ..PairScratch::default()
+        }
+    }
 }
 
 /// The margin within which an f32 similarity may differ from the exact one: candidates this
@@ -124,6 +129,26 @@ pub fn band_range(g: &[f64], c: f64, tau: f64) -> (usize, usize) {
     let lo = g.partition_point(|&x| x < c && !in_band(x, c, tau));
     let hi = lo + g[lo..].partition_point(|&x| in_band(x, c, tau));
     (lo, hi)
+}
+
+/// [`band_range`] in `g` of every label of `centres` (both sorted), into `lo` and `hi`: one
+/// merge-like walk instead of two binary searches per label. Both ends only move forward as
+/// the centre grows, and every label between the previous `hi` and the new `lo` is in band.
+pub fn band_ranges(g: &[f64], centres: &[f64], tau: f64, lo: &mut Vec<usize>, hi: &mut Vec<usize>) {
+    lo.clear();
+    hi.clear();
+    let (mut l, mut h) = (0, 0);
+    for &c in centres {
+        while l < g.len() && g[l] < c && !in_band(g[l], c, tau) {
+            l += 1;
+        }
+        h = h.max(l);
+        while h < g.len() && in_band(g[h], c, tau) {
+            h += 1;
+        }
+        lo.push(l);
+        hi.push(h);
+    }
 }
 
 /// Number of in-band frame pairs between two episodes (sorted time labels).
@@ -189,89 +214,76 @@ pub fn match_pair(
     if na == 0 || nb == 0 {
         return out;
     }
-    let dim = a.dim;
-    // Only computed entries are ever read, so the buffer is reused without clearing.
-    if scratch.sims.len() < na * nb {
-        scratch.sims.resize(na * nb, 0.0);
-    }
-    scratch.lo.clear();
-    scratch.hi.clear();
-    for &gi in a.g {
-        let (lo, hi) = band_range(b.g, gi, tau);
-        scratch.lo.push(lo);
-        scratch.hi.push(hi);
-        out.band_pairs += (hi - lo) as u64;
-    }
+    let s = scratch;
+    band_ranges(b.g, a.g, tau, &mut s.lo, &mut s.hi);
+    band_ranges(a.g, b.g, tau, &mut s.col_lo, &mut s.col_hi);
+    out.band_pairs = s.lo.iter().zip(&s.hi).map(|(l, h)| (h - l) as u64).sum();
+    let band = Band {
+        row_lo: &s.lo,
+        row_hi: &s.hi,
+        col_lo: &s.col_lo,
+        col_hi: &s.col_hi,
+    };
+    let kernel = *s.kernel.get_or_insert_with(Kernel::detect);
+    let p = &mut s.products;
+    band_products(kernel, a.embeddings, b.embeddings, a.dim, band, any, p);
+    out.computed_pairs = p.computed;
 
-    // The GEMMs: row tiles of `a` against the run of `b` their band covers, in column chunks
-    // each trimmed to the rows whose band reaches it, so that the corners of a tile that lie
-    // outside every row's band (the diagonal's staircase) are not multiplied.
-    let bt = MatRef::from_column_major_slice(b.embeddings, dim, nb);
-    let mut i0 = 0;
-    while i0 < na {
-        let i1 = (i0 + ROW_TILE).min(na);
-        let (c0, c1) = if any {
-            (0, nb)
-        } else {
-            (scratch.lo[i0], scratch.hi[i1 - 1])
-        };
-        let mut cc0 = c0;
-        while cc0 < c1 {
-            let cc1 = (cc0 + COL_CHUNK).min(c1);
-            let (r0, r1) = if any {
-                (i0, i1)
-            } else {
-                // Rows i with hi_i > cc0 (a suffix) and lo_i < cc1 (a prefix).
-                let r0 = i0 + scratch.hi[i0..i1].partition_point(|&h| h <= cc0);
-                let r1 = i0 + scratch.lo[i0..i1].partition_point(|&l| l < cc1);
-                (r0, r1.max(r0))
-            };
-            if r1 > r0 {
-                let lhs =
-                    MatRef::from_row_major_slice(&a.embeddings[r0 * dim..r1 * dim], r1 - r0, dim);
-                let rhs = bt.subcols(cc0, cc1 - cc0);
-                // Column-major `na × nb` (`sims[j * na + i]`).
-                let dst = MatMut::from_column_major_slice_with_stride_mut(
-                    &mut scratch.sims[cc0 * na + r0..],
-                    r1 - r0,
-                    cc1 - cc0,
-                    na,
-                );
-                matmul(dst, Accum::Replace, lhs, rhs, 1.0f32, Par::Seq);
-                out.computed_pairs += ((r1 - r0) * (cc1 - cc0)) as u64;
-            }
-            cc0 = cc1;
-        }
-        i0 = i1;
-    }
-    let sweep = Sweep {
-        a,
-        b,
-        tau,
+    let decide = Decide {
         keep: mp.keep,
         rho: mp.rho,
         exact_scores: mp.exact_scores,
+        margin: nomination_margin(a.dim),
     };
-    // Compiled for the CPU's vector width at run time (AVX2 / AVX-512 where present).
-    pulp::Arch::new().dispatch(SweepOp {
-        sweep: &sweep,
-        scratch,
-        out: &mut out,
-    });
+    let floor = (mp.keep as f32) - decide.margin;
+    let (sims, nbp) = (&p.sims, p.nbp);
+    // A representative is scored alone when no other candidate comes within the margin of
+    // it; otherwise (near-ties, exact ties) every candidate within the margin is re-scored in
+    // f64 and SPEC's tie rules decide.
+    for j in 0..nb {
+        let m1 = p.cols.m1[j];
+        out.b_best_band[j] = m1;
+        if m1 >= floor {
+            let q = b.row(j);
+            out.b_in_a[j] = if p.cols.m2[j] < m1 - decide.margin {
+                let i = p.cols.arg[j] as usize;
+                decide.single(q, a.row(i), i, m1)
+            } else {
+                let cut = m1 - decide.margin;
+                let nominees = (s.col_lo[j]..s.col_hi[j]).filter(|&i| sims[i * nbp + j] >= cut);
+                choose(nominees, |i| (q, a.row(i), a.g[i] - b.g[j]), mp.keep)
+            };
+        }
+    }
+    for i in 0..na {
+        let m1 = p.rows.m1[i];
+        out.a_best_band[i] = m1;
+        if m1 >= floor {
+            let q = a.row(i);
+            out.a_in_b[i] = if p.rows.m2[i] < m1 - decide.margin {
+                let j = p.rows.arg[i] as usize;
+                decide.single(q, b.row(j), j, m1)
+            } else {
+                let cut = m1 - decide.margin;
+                let row = &sims[i * nbp..];
+                let nominees = (s.lo[i]..s.hi[i]).filter(|&j| row[j] >= cut);
+                choose(nominees, |j| (q, b.row(j), b.g[j] - a.g[i]), mp.keep)
+            };
+        }
+    }
     if any {
-        let sims = &scratch.sims;
         out.a_best_any = (0..na)
             .map(|i| {
-                (0..nb)
-                    .map(|j| sims[j * na + i])
+                sims[i * nbp..i * nbp + nb]
+                    .iter()
+                    .copied()
                     .fold(f32::NEG_INFINITY, f32::max)
             })
             .collect();
         out.b_best_any = (0..nb)
             .map(|j| {
-                sims[j * na..(j + 1) * na]
-                    .iter()
-                    .copied()
+                (0..na)
+                    .map(|i| sims[i * nbp + j])
                     .fold(f32::NEG_INFINITY, f32::max)
             })
             .collect();
@@ -279,116 +291,23 @@ pub fn match_pair(
     out
 }
 
-/// The pass over a finished pair matrix that picks representatives in both directions.
-struct Sweep<'v> {
-    a: EpisodeView<'v>,
-    b: EpisodeView<'v>,
-    tau: f64,
+/// How a frame's representative is scored once its candidates are known.
+struct Decide {
     keep: f64,
     rho: f64,
     exact_scores: bool,
+    margin: f32,
 }
 
-/// [`Sweep::run`] as a `pulp` operation, so that it is compiled once per instruction set and
-/// the plain loops in it are vectorised for the CPU found at run time.
-struct SweepOp<'s, 'v> {
-    sweep: &'s Sweep<'v>,
-    scratch: &'s mut PairScratch,
-    out: &'s mut PairMatches,
-}
-
-impl pulp::WithSimd for SweepOp<'_, '_> {
-    type Output = ();
-
-    #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _simd: S) {
-        self.sweep.run(self.scratch, self.out);
-    }
-}
-
-impl Sweep<'_> {
-    #[inline(always)]
-    fn run(&self, scratch: &mut PairScratch, out: &mut PairMatches) {
-        let sims = &scratch.sims;
-        let (a, b, tau, keep) = (self.a, self.b, self.tau, self.keep);
-        let (na, nb) = (a.len(), b.len());
-        let margin = nomination_margin(a.dim);
-        let floor = (keep as f32) - margin;
-
-        // One sweep over the band, column by column (contiguous in `sims`): each column's
-        // best, and a running best two per row. A representative is scored alone when no other
-        // candidate comes within the margin of it; otherwise (near-ties, exact ties) every
-        // candidate within the margin is re-scored in f64 and SPEC's tie rules decide.
-        let (row_m1, row_m2, row_arg) = (
-            &mut scratch.row_m1,
-            &mut scratch.row_m2,
-            &mut scratch.row_arg,
-        );
-        row_m1.clear();
-        row_m1.resize(na, f32::NEG_INFINITY);
-        row_m2.clear();
-        row_m2.resize(na, f32::NEG_INFINITY);
-        row_arg.clear();
-        row_arg.resize(na, 0);
-        for j in 0..nb {
-            let (lo, hi) = band_range(a.g, b.g[j], tau);
-            if hi == lo {
-                continue;
-            }
-            let col = &sims[j * na + lo..j * na + hi];
-            // Branch-free reductions (they vectorise): the maximum, then how many come within
-            // the margin of it. Only then is the position looked for.
-            let m1 = col.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let (r1, r2, ra) = (
-                &mut row_m1[lo..hi],
-                &mut row_m2[lo..hi],
-                &mut row_arg[lo..hi],
-            );
-            for t in 0..col.len() {
-                let v = col[t];
-                let gt = v > r1[t];
-                r2[t] = r2[t].max(r1[t].min(v));
-                ra[t] = if gt { j as u32 } else { ra[t] };
-                r1[t] = r1[t].max(v);
-            }
-            out.b_best_band[j] = m1;
-            if m1 >= floor {
-                let q = b.row(j);
-                let close = col.iter().filter(|&&v| v >= m1 - margin).count();
-                out.b_in_a[j] = if close == 1 {
-                    let arg = lo + col.iter().position(|&v| v == m1).unwrap_or(0);
-                    self.single(q, a.row(arg), arg, m1, margin)
-                } else {
-                    let nominees = (lo..hi).filter(|&i| sims[j * na + i] >= m1 - margin);
-                    choose(nominees, |i| (q, a.row(i), a.g[i] - b.g[j]), keep)
-                };
-            }
-        }
-        for i in 0..na {
-            let m1 = row_m1[i];
-            out.a_best_band[i] = m1;
-            if m1 >= floor {
-                let q = a.row(i);
-                out.a_in_b[i] = if row_m2[i] < m1 - margin {
-                    let j = row_arg[i] as usize;
-                    self.single(q, b.row(j), j, m1, margin)
-                } else {
-                    let (lo, hi) = (scratch.lo[i], scratch.hi[i]);
-                    let nominees = (lo..hi).filter(|&j| sims[j * na + i] >= m1 - margin);
-                    choose(nominees, |j| (q, b.row(j), b.g[j] - a.g[i]), keep)
-                };
-            }
-        }
-    }
-
+impl Decide {
     /// Scores the unambiguous representative `k` (no other candidate within the margin).
     /// Its f32 score decides the keep and `ρ` thresholds exactly unless it lies within the
     /// margin of one of them; with a cap the f64 score is always taken, because the cap
     /// compares scores across episodes.
     #[inline(always)]
-    fn single(&self, q: &[f32], c: &[f32], k: usize, f32_score: f32, margin: f32) -> Option<Rep> {
+    fn single(&self, q: &[f32], c: &[f32], k: usize, f32_score: f32) -> Option<Rep> {
         let s = f64::from(f32_score);
-        let m = f64::from(margin);
+        let m = f64::from(self.margin);
         if !self.exact_scores && (s - self.keep).abs() > m && (s - self.rho).abs() > m {
             keep(s, k, self.keep)
         } else {
@@ -441,6 +360,177 @@ mod tests {
         assert_eq!(band_range(&g, 0.0, 0.1), (0, 0));
         assert_eq!(band_range(&g, 1.0, 0.25), (3, 5));
         assert_eq!(band_range(&g, 0.375, 0.125), (1, 3));
+    }
+
+    #[test]
+    fn band_ranges_equal_band_range_per_centre() {
+        let g = [0.125, 0.25, 0.25, 0.5, 0.75, 0.875, 1.0];
+        let centres = [0.0, 0.125, 0.25, 0.375, 0.375, 0.625, 1.0, 1.5];
+        for tau in [0.0, 0.125, 0.25, 0.3, 2.0] {
+            let (mut lo, mut hi) = (Vec::new(), Vec::new());
+            band_ranges(&g, &centres, tau, &mut lo, &mut hi);
+            for (k, &c) in centres.iter().enumerate() {
+                assert_eq!(
+                    (lo[k], hi[k]),
+                    band_range(&g, c, tau),
+                    "τ {tau}, centre {c}"
+                );
+            }
+        }
+    }
+
+    /// Random unit vectors from a seed (xorshift), with some rows copied onto others so that
+    /// exact ties occur.
+    fn episode(seed: u64, n: usize, dim: usize, copies: &[(usize, usize)]) -> Vec<f32> {
+        let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        };
+        // A shared direction makes similarities high and close, as real frames' are.
+        let shared: Vec<f32> = (0..dim).map(|_| next()).collect();
+        let mut e: Vec<f32> = (0..n * dim)
+            .map(|k| 3.0 * shared[k % dim] + next())
+            .collect();
+        for row in e.chunks_mut(dim) {
+            let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt();
+            row.iter_mut().for_each(|v| *v /= norm);
+        }
+        for &(from, to) in copies {
+            if from < n && to < n {
+                e.copy_within(from * dim..(from + 1) * dim, to * dim);
+            }
+        }
+        e
+    }
+
+    /// SPEC §2 by brute force: the in-band frame of `other` with the highest f64 score, ties
+    /// to the smaller `|Δg|`, then the smaller index; kept when it reaches `keep`.
+    fn naive_rep(q: &[f32], g: f64, other: &EpisodeView<'_>, tau: f64, keep: f64) -> Option<Rep> {
+        let mut best: Option<(f64, f64, usize)> = None;
+        for j in 0..other.len() {
+            let dg = (other.g[j] - g).abs();
+            if !in_band(g, other.g[j], tau) {
+                continue;
+            }
+            let s = dot_f64(q, other.row(j));
+            if best.is_none_or(|(bs, bdg, _)| s > bs || (s == bs && dg < bdg)) {
+                best = Some((s, dg, j));
+            }
+        }
+        best.filter(|b| b.0 >= keep)
+            .map(|(sim, _, k)| Rep { k: k as u32, sim })
+    }
+
+    fn check_direction(
+        q: &EpisodeView<'_>,
+        other: &EpisodeView<'_>,
+        reps: &[Option<Rep>],
+        best_band: &[f32],
+        mp: &MatchParams,
+        what: &str,
+    ) {
+        let margin = f64::from(nomination_margin(q.dim));
+        for i in 0..q.len() {
+            let want = naive_rep(q.row(i), q.g[i], other, mp.tau, mp.keep);
+            let got = reps[i];
+            assert_eq!(got.map(|r| r.k), want.map(|r| r.k), "{what}: frame {i}");
+            if let (Some(g), Some(w)) = (got, want) {
+                if mp.exact_scores {
+                    assert_eq!(g.sim, w.sim, "{what}: frame {i} exact score");
+                } else {
+                    assert!((g.sim - w.sim).abs() <= margin, "{what}: frame {i} score");
+                }
+            }
+            let band_best = (0..other.len())
+                .filter(|&j| in_band(q.g[i], other.g[j], mp.tau))
+                .map(|j| dot_f64(q.row(i), other.row(j)))
+                .fold(f64::NEG_INFINITY, f64::max);
+            if band_best == f64::NEG_INFINITY {
+                assert_eq!(
+                    best_band[i],
+                    f32::NEG_INFINITY,
+                    "{what}: frame {i} empty band"
+                );
+            } else {
+                let d = (f64::from(best_band[i]) - band_best).abs();
+                assert!(d <= margin, "{what}: frame {i} best in band off by {d}");
+            }
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(96))]
+
+        /// Both product kernels pick exactly SPEC's representatives, on frames laid out on a
+        /// grid of time labels so that some pairs sit exactly at `|Δg| = τ`, with copied frames
+        /// (exact ties), odd dimensions (a vector tail) and sizes that leave partial tiles.
+        #[test]
+        fn kernels_pick_the_naive_representatives(
+            seed in 0u64..1 << 40,
+            na in 1usize..27,
+            nb in 1usize..27,
+            dim in proptest::sample::select(vec![1usize, 5, 16, 37, 64]),
+            tau_eighths in 0u32..9,
+            keep in proptest::sample::select(vec![-1.0f64, 0.5, 0.9]),
+            exact_scores: bool,
+            coverage_any: bool,
+            copies in proptest::collection::vec((0usize..27, 0usize..27), 0..6),
+        ) {
+            // Labels k/8 (repeats allowed): exact in binary, so band edges are exact too.
+            let labels = |n: usize, salt: u64| -> Vec<f64> {
+                let mut g: Vec<f64> = (0..n)
+                    .map(|k| ((k as u64 * 7 + salt) % 9) as f64 / 8.0)
+                    .collect();
+                g.sort_by(f64::total_cmp);
+                g
+            };
+            let (ga, gb) = (labels(na, seed % 5), labels(nb, seed % 3));
+            let ea = episode(seed, na, dim, &copies);
+            let eb = episode(seed ^ 0xABCD, nb, dim, &copies);
+            // Some frames of b are copies of frames of a: ties across the pair as well.
+            let mut eb = eb;
+            for &(from, to) in &copies {
+                if from < na && to < nb {
+                    eb[to * dim..(to + 1) * dim].copy_from_slice(&ea[from * dim..(from + 1) * dim]);
+                }
+            }
+            let a = EpisodeView { embeddings: &ea, g: &ga, dim };
+            let b = EpisodeView { embeddings: &eb, g: &gb, dim };
+            let mp = MatchParams {
+                tau: f64::from(tau_eighths) / 8.0,
+                keep,
+                rho: keep.max(0.0),
+                coverage_any,
+                exact_scores,
+            };
+            let mut reps = Vec::new();
+            for kernel in [Kernel::detect(), Kernel::Gemm] {
+                let mut scratch = PairScratch::with_kernel(kernel);
+                let pair = match_pair(a, b, &mp, &mut scratch);
+                check_direction(&a, &b, &pair.a_in_b, &pair.a_best_band, &mp, "a in b");
+                check_direction(&b, &a, &pair.b_in_a, &pair.b_best_band, &mp, "b in a");
+                proptest::prop_assert_eq!(pair.band_pairs, band_pair_count(&ga, &gb, mp.tau));
+                proptest::prop_assert!(pair.computed_pairs >= pair.band_pairs);
+                if coverage_any {
+                    let margin = nomination_margin(dim);
+                    for i in 0..na {
+                        let best = (0..nb).map(|j| dot_f64(a.row(i), b.row(j))).fold(f64::MIN, f64::max);
+                        proptest::prop_assert!((f64::from(pair.a_best_any[i]) - best).abs() <= f64::from(margin));
+                    }
+                    for j in 0..nb {
+                        let best = (0..na).map(|i| dot_f64(a.row(i), b.row(j))).fold(f64::MIN, f64::max);
+                        proptest::prop_assert!((f64::from(pair.b_best_any[j]) - best).abs() <= f64::from(margin));
+                    }
+                }
+                reps.push((pair.a_in_b, pair.b_in_a));
+                // A reused scratch (bigger buffers, stale entries) gives the same answer.
+                let again = match_pair(a, b, &mp, &mut scratch);
+                proptest::prop_assert_eq!(&again.a_in_b, &reps.last().unwrap().0);
+            }
+        }
     }
 
     #[test]

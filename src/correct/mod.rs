@@ -14,6 +14,7 @@
 pub mod advantage;
 pub mod diagnostics;
 pub mod exact;
+pub mod kernel;
 pub mod matches;
 pub mod metrics;
 pub mod refine;
