@@ -279,7 +279,10 @@ fn best_two(values: impl Iterator<Item = (usize, f32)>) -> (f32, f32, u32) {
     (m1, m2, arg)
 }
 
+// AVX-512 intrinsics are stable since Rust 1.89: this module, and so the crate, needs it
+// (the crate's `rust-version` still says 1.85; raising it is the lead's call, see the report).
 #[cfg(target_arch = "x86_64")]
+#[clippy::msrv = "1.89"]
 mod avx512 {
     //! The fused kernel. Every function here is `unsafe` only because it needs AVX-512F,
     //! AVX2 and FMA and reads through raw pointers; callers check both (see each SAFETY note).
@@ -461,6 +464,7 @@ mod avx512 {
     /// # Safety
     /// AVX-512F and FMA present; `R` rows of `dim` floats readable at `pa`, `C` at `pb`.
     #[target_feature(enable = "avx512f,avx2,fma")]
+    #[allow(clippy::needless_range_loop)] // `acc[r][c]` reads as the tile it is
     unsafe fn tile<const R: usize, const C: usize>(
         pa: *const f32,
         pb: *const f32,
@@ -472,8 +476,11 @@ mod avx512 {
         let whole = dim / 16;
         let mut done = 0;
         if R == 3 && C == 8 && whole > 0 {
-            // `[[__m512; 8]; 3]` is 24 contiguous registers' worth, in `acc[r][c]` order.
-            main_loop_3x8(pa, pb, stride_b, dim, whole, acc.as_mut_ptr().cast());
+            let z = main_loop_3x8(pa, pb, stride_b, dim, whole);
+            // `acc` is `[[__m512; 8]; 3]` in this branch (`R == 3`, `C == 8`).
+            for (r, row) in acc.iter_mut().enumerate() {
+                row.copy_from_slice(&z[r][..C]);
+            }
             done = whole;
         }
         for kk in done..whole {
@@ -516,7 +523,7 @@ mod avx512 {
     ///
     /// # Safety
     /// The CPU must have AVX-512F; `chunks ≥ 1`; 3 rows of `dim ≥ 16·chunks` floats readable
-    /// at `pa`, 8 at `pb`; `acc` is 24 writable `__m512`.
+    /// at `pa`, 8 at `pb` (rows `stride_b` floats apart). Returns the accumulators by row.
     #[target_feature(enable = "avx512f")]
     unsafe fn main_loop_3x8(
         pa: *const f32,
@@ -524,8 +531,8 @@ mod avx512 {
         stride_b: usize,
         dim: usize,
         chunks: usize,
-        acc: *mut __m512,
-    ) {
+    ) -> [[__m512; 8]; 3] {
+        let mut z = [_mm512_setzero_ps(); 24];
         std::arch::asm!(
                 "vxorps zmm0, zmm0, zmm0",
                 "vxorps zmm1, zmm1, zmm1",
@@ -597,30 +604,6 @@ mod avx512 {
                 "add {pb4}, 64",
                 "dec {n}",
                 "jnz 2b",
-                "vmovups [{acc} + 0], zmm0",
-                "vmovups [{acc} + 64], zmm3",
-                "vmovups [{acc} + 128], zmm6",
-                "vmovups [{acc} + 192], zmm9",
-                "vmovups [{acc} + 256], zmm12",
-                "vmovups [{acc} + 320], zmm15",
-                "vmovups [{acc} + 384], zmm18",
-                "vmovups [{acc} + 448], zmm21",
-                "vmovups [{acc} + 512], zmm1",
-                "vmovups [{acc} + 576], zmm4",
-                "vmovups [{acc} + 640], zmm7",
-                "vmovups [{acc} + 704], zmm10",
-                "vmovups [{acc} + 768], zmm13",
-                "vmovups [{acc} + 832], zmm16",
-                "vmovups [{acc} + 896], zmm19",
-                "vmovups [{acc} + 960], zmm22",
-                "vmovups [{acc} + 1024], zmm2",
-                "vmovups [{acc} + 1088], zmm5",
-                "vmovups [{acc} + 1152], zmm8",
-                "vmovups [{acc} + 1216], zmm11",
-                "vmovups [{acc} + 1280], zmm14",
-                "vmovups [{acc} + 1344], zmm17",
-                "vmovups [{acc} + 1408], zmm20",
-                "vmovups [{acc} + 1472], zmm23",
                 pa = inout(reg) pa => _,
                 pb = inout(reg) pb => _,
                 pb4 = inout(reg) pb.add(4 * stride_b) => _,
@@ -628,37 +611,38 @@ mod avx512 {
                 da = in(reg) dim * 4,
                 db = in(reg) stride_b * 4,
                 db3 = in(reg) stride_b * 12,
-                acc = in(reg) acc,
-                out("zmm0") _,
-                out("zmm1") _,
-                out("zmm2") _,
-                out("zmm3") _,
-                out("zmm4") _,
-                out("zmm5") _,
-                out("zmm6") _,
-                out("zmm7") _,
-                out("zmm8") _,
-                out("zmm9") _,
-                out("zmm10") _,
-                out("zmm11") _,
-                out("zmm12") _,
-                out("zmm13") _,
-                out("zmm14") _,
-                out("zmm15") _,
-                out("zmm16") _,
-                out("zmm17") _,
-                out("zmm18") _,
-                out("zmm19") _,
-                out("zmm20") _,
-                out("zmm21") _,
-                out("zmm22") _,
-                out("zmm23") _,
+                out("zmm0") z[0],
+                out("zmm1") z[1],
+                out("zmm2") z[2],
+                out("zmm3") z[3],
+                out("zmm4") z[4],
+                out("zmm5") z[5],
+                out("zmm6") z[6],
+                out("zmm7") z[7],
+                out("zmm8") z[8],
+                out("zmm9") z[9],
+                out("zmm10") z[10],
+                out("zmm11") z[11],
+                out("zmm12") z[12],
+                out("zmm13") z[13],
+                out("zmm14") z[14],
+                out("zmm15") z[15],
+                out("zmm16") z[16],
+                out("zmm17") z[17],
+                out("zmm18") z[18],
+                out("zmm19") z[19],
+                out("zmm20") z[20],
+                out("zmm21") z[21],
+                out("zmm22") z[22],
+                out("zmm23") z[23],
                 out("zmm24") _,
                 out("zmm25") _,
                 out("zmm26") _,
                 out("zmm27") _,
-                options(nostack),
+                options(nostack, readonly),
         );
+        // Register `3c + r` accumulated row `r` against column `c`.
+        std::array::from_fn(|r| std::array::from_fn(|c| z[3 * c + r]))
     }
 
     /// The lane sums of eight registers, as one 8-lane vector. Each sum is taken by the same
