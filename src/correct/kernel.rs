@@ -130,6 +130,8 @@ pub fn band_products(
     let (na, nb) = (band.row_lo.len(), band.col_lo.len());
     assert!(a.len() == na * dim && b.len() == nb * dim && dim > 0);
     assert!(band.row_hi.len() == na && band.col_hi.len() == nb);
+    // The AVX-512 kernel reads the rows of `a` the column bands name: they must exist.
+    assert!(band.col_hi.iter().all(|&h| h <= na));
     out.nbp = nb.div_ceil(NR) * NR;
     if out.sims.len() < na * out.nbp {
         out.sims.resize(na * out.nbp, 0.0);
