@@ -365,7 +365,7 @@ fn cdr_header() -> Vec<u8> {
 }
 
 fn cdr_string(b: &mut Vec<u8>, s: &str) {
-    while b.len() % 4 != 0 {
+    while !b.len().is_multiple_of(4) {
         b.push(0);
     }
     b.extend_from_slice(&(s.len() as u32 + 1).to_le_bytes());
@@ -374,7 +374,7 @@ fn cdr_string(b: &mut Vec<u8>, s: &str) {
 }
 
 fn cdr_u32(b: &mut Vec<u8>, v: u32) {
-    while (b.len() - 4) % 4 != 0 {
+    while !(b.len() - 4).is_multiple_of(4) {
         b.push(0);
     }
     b.extend_from_slice(&v.to_le_bytes());
@@ -656,7 +656,7 @@ fn mutated_mcap_recordings_never_panic() {
             ));
             // Every 8th case through a real file, as `urvc embed` and the upload route read it.
             n.set(n.get() + 1);
-            if n.get() % 8 == 0 {
+            if n.get().is_multiple_of(8) {
                 std::fs::write(&file, &b).expect("write");
                 check(episode_from_mcap(&file, &opts, None));
             }

@@ -281,10 +281,8 @@ fn best_two(values: impl Iterator<Item = (usize, f32)>) -> (f32, f32, u32) {
     (m1, m2, arg)
 }
 
-// AVX-512 intrinsics are stable since Rust 1.89: this module, and so the crate, needs it
-// (the crate's `rust-version` still says 1.85; raising it is the lead's call, see the report).
+// AVX-512 intrinsics are stable since Rust 1.89: the crate's `rust-version`.
 #[cfg(target_arch = "x86_64")]
-#[clippy::msrv = "1.89"]
 mod avx512 {
     //! The fused kernel. Every function here is `unsafe` only because it needs AVX-512F,
     //! AVX2 and FMA and reads through raw pointers; callers check both (see each SAFETY note).

@@ -638,7 +638,7 @@ pub fn fit_projection(views: &[EpisodeView<'_>], params: &IndexParams) -> Projec
     let mut i = 0usize;
     for v in views {
         for k in 0..v.len() {
-            if i % step == 0 {
+            if i.is_multiple_of(step) {
                 sample.extend_from_slice(&v.embeddings[k * dim..(k + 1) * dim]);
             }
             i += 1;
