@@ -58,6 +58,12 @@ pub struct ScaleReport {
     pub raw_f16_mib: f64,
     /// peak RSS / raw f16 vectors.
     pub memory_ratio: f64,
+    /// Stopping the writer: finishing the queue and writing the shutdown checkpoint (hnsw).
+    pub shutdown_seconds: f64,
+    /// A restart on the same directory until labels can be served, with the saved labels
+    /// file removed so that the hnsw state must be loaded from the checkpoint (or, with the
+    /// exact engine, recomputed from the store).
+    pub restart_seconds: f64,
 }
 
 /// The process's peak resident set (VmHWM), MiB; 0 where /proc is not readable.
@@ -161,9 +167,18 @@ pub fn bench_scale(
         }
     }
     let total_seconds = t0.elapsed().as_secs_f64();
+    let t = Instant::now();
     drop(handle);
     let _ = writer.join();
+    let shutdown_seconds = t.elapsed().as_secs_f64();
     let peak = peak_rss_mib();
+    let _ = std::fs::remove_file(cfg.data_dir.join("labels-at-shutdown.json"));
+    let t = Instant::now();
+    let opened = Store::open(&cfg.data_dir).map_err(|e| e.to_string())?;
+    let (handle, writer, _) = corpus::start(opened, opts).map_err(|e| e.to_string())?;
+    let restart_seconds = t.elapsed().as_secs_f64();
+    drop(handle);
+    let _ = writer.join();
     let raw = (frames * cfg.dim * 2) as f64 / (1024.0 * 1024.0);
     Ok(ScaleReport {
         episodes: cfg.episodes,
@@ -174,5 +189,7 @@ pub fn bench_scale(
         peak_rss_mib: peak,
         raw_f16_mib: raw,
         memory_ratio: peak / raw.max(1e-9),
+        shutdown_seconds,
+        restart_seconds,
     })
 }

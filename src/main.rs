@@ -921,6 +921,7 @@ fn run(cli: Cli) -> Result<()> {
             ec.index.episodes_per_query = episodes_per_query;
             ec.index.query_stride = query_stride;
             let tmp;
+            let a_data_dir_was_given = data_dir.is_some();
             let dir = match data_dir {
                 Some(d) => d,
                 None => {
@@ -949,7 +950,12 @@ fn run(cli: Cli) -> Result<()> {
             );
             let r = urvc::bench_scale::bench_scale(&cfg, &mut |d| bar.set_position(d as u64));
             bar.finish_and_clear();
-            let _ = std::fs::remove_dir_all(&dir);
+            // Only the directory made here; one the user named is theirs to keep.
+            if a_data_dir_was_given {
+                eprintln!("urvc: the corpus stays in {}", dir.display());
+            } else {
+                let _ = std::fs::remove_dir_all(&dir);
+            }
             let r = r.map_err(BadInput)?;
             println!("{}", serde_json::to_string_pretty(&r)?);
             eprintln!("| episodes | frames | engine | elapsed (s) | update p50 (ms) | p95 (ms) | max (ms) | peak RSS (MiB) | raw f16 (MiB) |");
@@ -969,8 +975,8 @@ fn run(cli: Cli) -> Result<()> {
                 );
             }
             eprintln!(
-                "total {:.0} s; peak RSS {:.0} MiB = {:.2} × the raw f16 vectors",
-                r.total_seconds, r.peak_rss_mib, r.memory_ratio
+                "total {:.0} s; peak RSS {:.0} MiB = {:.2} × the raw f16 vectors; shutdown {:.1} s, restart {:.1} s",
+                r.total_seconds, r.peak_rss_mib, r.memory_ratio, r.shutdown_seconds, r.restart_seconds
             );
             Ok(())
         }
