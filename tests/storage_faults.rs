@@ -599,3 +599,34 @@ fn kill9_in_a_loop_under_concurrent_ingest_and_deletes_loses_nothing_acknowledge
         l.tally
     );
 }
+
+/// An MCAP upload streams to a file under the data directory first: on a full disk that write
+/// fails, and the answer is the same clean 507 as a JSON ingest, with nothing stored and no
+/// upload file left behind.
+#[test]
+fn an_mcap_upload_on_a_full_disk_answers_507() {
+    let tmp = tempdir();
+    let Some(_mount) = tmpfs_or_skip("mcap full disk", &tmp.path().join("data"), "8m") else {
+        return;
+    };
+    let server = Server::start(tmp.path(), &[], &[]);
+    let filler = tmp.path().join("data").join("filler");
+    fill_leaving(&filler, 64 * 1024);
+    // Larger than what is left; it never gets as far as being read as MCAP.
+    let body = vec![0x5au8; 1 << 20];
+    let (s, v) = server.req(
+        "POST",
+        "/v1/episodes/rec-1/mcap",
+        "application/octet-stream",
+        &body,
+    );
+    assert_storage_full(s, &v, "mcap upload");
+    assert!(server.list().is_empty());
+    let uploads = tmp.path().join("data").join("uploads");
+    let left: Vec<_> = std::fs::read_dir(&uploads)
+        .map(|d| d.flatten().map(|e| e.path()).collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "upload leftovers: {left:?}");
+    let (s, _) = server.get("/healthz");
+    assert_eq!(s, 200);
+}

@@ -234,6 +234,20 @@ pub fn spawn_sweeper(state: &Arc<AppState>) {
     });
 }
 
+/// A failed write of the upload file: 507 `storage_full` when the disk is full (the client
+/// can free space and retry; nothing was stored), else the server's own 500.
+fn io_failure(what: &str, e: std::io::Error) -> ApiError {
+    if matches!(e.raw_os_error(), Some(libc::ENOSPC | libc::EDQUOT)) {
+        tracing::error!("storage full: {what}: {e}");
+        return ApiError::new(
+            StatusCode::INSUFFICIENT_STORAGE,
+            "storage_full",
+            format!("{what}: the disk is full ({e}); nothing of this request was stored — free space and retry"),
+        );
+    }
+    internal(what, e)
+}
+
 fn internal(what: &str, e: impl std::fmt::Display) -> ApiError {
     ApiError::new(
         StatusCode::INTERNAL_SERVER_ERROR,
@@ -336,7 +350,7 @@ async fn receive(body: Body, path: &Path, limit: u64) -> Result<u64, ApiError> {
         .create_new(true)
         .open(path)
         .await
-        .map_err(|e| internal("cannot create the upload file", e))?;
+        .map_err(|e| io_failure("cannot create the upload file", e))?;
     let mut out = tokio::io::BufWriter::with_capacity(1 << 20, file);
     let mut body = body;
     let mut total = 0u64;
@@ -357,11 +371,11 @@ async fn receive(body: Body, path: &Path, limit: u64) -> Result<u64, ApiError> {
         }
         out.write_all(&data)
             .await
-            .map_err(|e| internal("writing the upload file", e))?;
+            .map_err(|e| io_failure("writing the upload file", e))?;
     }
     out.flush()
         .await
-        .map_err(|e| internal("writing the upload file", e))?;
+        .map_err(|e| io_failure("writing the upload file", e))?;
     if total == 0 {
         return Err(ApiError::new(
             StatusCode::BAD_REQUEST,
@@ -411,12 +425,8 @@ fn read_recording(rec: &Recordings, path: &Path, opts: &McapOptions) -> Result<R
         rec.begin(&key);
         if let Err(e) = rec.thumbnails.write(&episode.id, hash, &jpegs) {
             rec.finish(key, false);
-            tracing::error!("storing thumbnails failed: {e}");
-            return Err(ApiError::new(
-                StatusCode::INTERNAL_SERVER_ERROR,
-                "storage_failed",
-                format!("{e}; nothing of this request was acknowledged"),
-            ));
+            // 507 storage_full on a full disk, else 500 storage_failed.
+            return Err(ApiError::from(e));
         }
     }
     Ok(Read {
