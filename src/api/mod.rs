@@ -168,7 +168,12 @@ pub async fn serve(
             frames = startup.frames,
             corpus_version = startup.version,
             secs = format!("{:.3}", startup.rebuild_secs),
-            "derived state recomputed from the store"
+            "{}",
+            match startup.from_checkpoint {
+                Some(_) =>
+                    "derived state loaded from the index checkpoint and brought up to the store",
+                None => "derived state recomputed from the store",
+            }
         );
     }
     let history = HistoryReader::open(&config.server.data_dir)?;

@@ -364,6 +364,8 @@ pub struct Startup {
     pub rebuild_secs: f64,
     /// Labels came from the file a clean shutdown saved (match state rebuilt behind them).
     pub from_saved_labels: bool,
+    /// The hnsw state came from the index checkpoint of this corpus version (not replayed).
+    pub from_checkpoint: Option<u64>,
 }
 
 /// Starts the writer on the opened store: rebuilds every task's match state from the stored
@@ -382,6 +384,7 @@ pub fn start(
     let saved = load_saved_labels(&dir, version, &opts.params, &opened.episodes);
     let from_saved = saved.is_some();
     let ckpt = checkpoint::load(&dir, &opts.params, &opts.engine, version, &opened.episodes);
+    let from_checkpoint = ckpt.as_ref().map(|c| c.corpus_version);
     let mut writer = Writer::new(opened.store, opts, version, Arc::clone(&shared));
     let episodes = opened.episodes;
     let rebuild = move |writer: &mut Writer| -> Result<(), CorpusError> {
@@ -454,6 +457,7 @@ pub fn start(
         version,
         rebuild_secs: t0.elapsed().as_secs_f64(),
         from_saved_labels: from_saved,
+        from_checkpoint,
     };
     Ok((CorpusHandle { tx, shared }, join, startup))
 }
