@@ -101,13 +101,16 @@ impl From<StoreError> for ApiError {
     }
 }
 
+/// Whether an I/O error means the file system ran out of space or quota.
+pub fn is_disk_full(e: &std::io::Error) -> bool {
+    matches!(e.raw_os_error(), Some(libc::ENOSPC | libc::EDQUOT))
+}
+
 /// Whether a store error means the file system ran out of space or quota: `ENOSPC` /
 /// `EDQUOT` from a file write, or SQLite's `SQLITE_FULL` (its own mapping of the same).
 pub fn is_storage_full(e: &StoreError) -> bool {
     match e {
-        StoreError::Io { source, .. } => {
-            matches!(source.raw_os_error(), Some(libc::ENOSPC | libc::EDQUOT))
-        }
+        StoreError::Io { source, .. } => is_disk_full(source),
         StoreError::Sql(q) => q.sqlite_error_code() == Some(rusqlite::ErrorCode::DiskFull),
         _ => false,
     }

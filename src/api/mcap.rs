@@ -237,7 +237,7 @@ pub fn spawn_sweeper(state: &Arc<AppState>) {
 /// A failed write of the upload file: 507 `storage_full` when the disk is full (the client
 /// can free space and retry; nothing was stored), else the server's own 500.
 fn io_failure(what: &str, e: std::io::Error) -> ApiError {
-    if matches!(e.raw_os_error(), Some(libc::ENOSPC | libc::EDQUOT)) {
+    if super::error::is_disk_full(&e) {
         tracing::error!("storage full: {what}: {e}");
         return ApiError::new(
             StatusCode::INSUFFICIENT_STORAGE,

@@ -38,7 +38,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{episode_of, view_of, EngineMode, Kept, Member, TaskState, Writer};
 use crate::correct::matches::Slot;
-use crate::index::persist::{file_sum, write_atomically, FileSum, IndexFile, PersistError};
+use crate::index::persist::{file_sum, io_err, write_atomically, FileSum, IndexFile, PersistError};
 use crate::index::{IndexParams, TaskIndex};
 use crate::model::Params;
 use crate::store::StoredEpisode;
@@ -108,13 +108,6 @@ fn codec() -> impl Options {
     bincode::DefaultOptions::new()
         .with_fixint_encoding()
         .with_little_endian()
-}
-
-fn io_err(path: &Path, source: std::io::Error) -> PersistError {
-    PersistError::Io {
-        path: path.display().to_string(),
-        source,
-    }
 }
 
 fn engine_key(engine: &EngineMode) -> Option<EngineKey> {

@@ -39,7 +39,8 @@ pub enum PersistError {
     },
 }
 
-fn io_err(path: &Path, source: std::io::Error) -> PersistError {
+/// An I/O error on `path`, as a checkpoint error.
+pub(crate) fn io_err(path: &Path, source: std::io::Error) -> PersistError {
     PersistError::Io {
         path: path.display().to_string(),
         source,
