@@ -101,8 +101,33 @@ pub fn nomination_margin(dim: usize) -> f32 {
 
 /// The dot product in f64, in a fixed order (eight interleaved partial sums), so that the same
 /// two vectors always give the same bits wherever they are compared.
-#[inline(always)]
+///
+/// On CPUs with AVX-512 the same loop is compiled for 512-bit registers: each of the eight
+/// partial sums is one lane, multiplied then added exactly as the portable loop does (Rust
+/// never fuses them), so both give the same bits. The portable build targets SSE2, where this
+/// loop is two lanes wide and was ~18% of the hnsw write path's time (perf, 800 episodes).
+#[inline]
 pub fn dot_f64(a: &[f32], b: &[f32]) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static AVX512: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        if *AVX512.get_or_init(|| std::is_x86_feature_detected!("avx512f")) {
+            // SAFETY: the CPU supports AVX-512F (checked just above), which is all
+            // `dot_f64_avx512` is compiled for; it is otherwise safe code over two slices.
+            return unsafe { dot_f64_avx512(a, b) };
+        }
+    }
+    dot_f64_portable(a, b)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn dot_f64_avx512(a: &[f32], b: &[f32]) -> f64 {
+    dot_f64_portable(a, b)
+}
+
+#[inline(always)]
+fn dot_f64_portable(a: &[f32], b: &[f32]) -> f64 {
     let mut acc = [0.0f64; 8];
     let chunks = a.len() / 8;
     for c in 0..chunks {
@@ -289,6 +314,52 @@ pub fn match_pair(
             .collect();
     }
     out
+}
+
+/// [`match_pair`] with `b` cut to its frames `rows`: the window of `b` whose frames nominated
+/// `a` (the hnsw engine). `b`'s frames outside it get no representative in `a`, and `a`'s
+/// frames are matched against the window only; indices in the result are `b`'s own. The
+/// whole range is exactly [`match_pair`].
+pub fn match_pair_rows(
+    a: EpisodeView<'_>,
+    b: EpisodeView<'_>,
+    rows: std::ops::Range<usize>,
+    mp: &MatchParams,
+    scratch: &mut PairScratch,
+) -> PairMatches {
+    let nb = b.len();
+    let (lo, hi) = (rows.start.min(nb), rows.end.min(nb));
+    if lo == 0 && hi == nb {
+        return match_pair(a, b, mp, scratch);
+    }
+    let window = EpisodeView {
+        embeddings: &b.embeddings[lo * b.dim..hi * b.dim],
+        g: &b.g[lo..hi],
+        dim: b.dim,
+    };
+    let mut part = match_pair(a, window, mp, scratch);
+    for r in part.a_in_b.iter_mut().flatten() {
+        r.k += lo as u32;
+    }
+    let widen = |v: Vec<f32>| -> Vec<f32> {
+        let mut w = vec![f32::NEG_INFINITY; nb];
+        if v.len() == hi - lo {
+            w[lo..hi].copy_from_slice(&v);
+        }
+        w
+    };
+    let mut b_in_a = vec![None; nb];
+    b_in_a[lo..hi].copy_from_slice(&part.b_in_a);
+    PairMatches {
+        b_in_a,
+        b_best_band: widen(std::mem::take(&mut part.b_best_band)),
+        b_best_any: if mp.coverage_any {
+            widen(std::mem::take(&mut part.b_best_any))
+        } else {
+            Vec::new()
+        },
+        ..part
+    }
 }
 
 /// How a frame's representative is scored once its candidates are known.
@@ -530,6 +601,73 @@ mod tests {
                 let again = match_pair(a, b, &mp, &mut scratch);
                 proptest::prop_assert_eq!(&again.a_in_b, &reps.last().unwrap().0);
             }
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+
+        /// A row window of `b`: its frames get SPEC's representative in `a` (what the whole
+        /// pair gives them), frames outside get none, and `a`'s frames get SPEC's
+        /// representative among the window's frames, indexed in `b`.
+        #[test]
+        fn a_row_window_matches_as_if_b_were_cut_to_it(
+            seed in 0u64..1 << 40,
+            na in 1usize..20,
+            nb in 1usize..20,
+            from in 0usize..22,
+            len in 0usize..22,
+            exact_scores: bool,
+        ) {
+            let dim = 16;
+            let ga: Vec<f64> = (1..=na).map(|k| k as f64 / na as f64).collect();
+            let gb: Vec<f64> = (1..=nb).map(|k| k as f64 / nb as f64).collect();
+            let (ea, eb) = (episode(seed, na, dim, &[]), episode(seed ^ 0x5A5A, nb, dim, &[]));
+            let a = EpisodeView { embeddings: &ea, g: &ga, dim };
+            let b = EpisodeView { embeddings: &eb, g: &gb, dim };
+            let mp = MatchParams { tau: 0.3, keep: 0.5, rho: 0.5, coverage_any: false, exact_scores };
+            let mut scratch = PairScratch::default();
+            let whole = match_pair(a, b, &mp, &mut scratch);
+            let rows = from..from + len;
+            let part = match_pair_rows(a, b, rows.clone(), &mp, &mut scratch);
+            proptest::prop_assert_eq!(part.b_in_a.len(), nb);
+            proptest::prop_assert_eq!(part.b_best_band.len(), nb);
+            for j in 0..nb {
+                if rows.contains(&j) {
+                    proptest::prop_assert_eq!(part.b_in_a[j].map(|r| r.k), whole.b_in_a[j].map(|r| r.k));
+                } else {
+                    proptest::prop_assert_eq!(part.b_in_a[j], None);
+                    proptest::prop_assert_eq!(part.b_best_band[j], f32::NEG_INFINITY);
+                }
+            }
+            let (lo, hi) = (from.min(nb), (from + len).min(nb));
+            let cut_e = &eb[lo * dim..hi * dim];
+            let cut = EpisodeView { embeddings: cut_e, g: &gb[lo..hi], dim };
+            for (i, &g) in ga.iter().enumerate() {
+                let want = naive_rep(a.row(i), g, &cut, mp.tau, mp.keep).map(|r| r.k as usize + lo);
+                proptest::prop_assert_eq!(part.a_in_b[i].map(|r| r.k as usize), want, "a frame {}", i);
+            }
+        }
+    }
+
+    /// The AVX-512 build of the loop gives the portable loop's bits (odd lengths included).
+    #[test]
+    fn dot_f64_gives_the_portable_bits() {
+        let mut x = 0x9E37_79B9_7F4A_7C15u64;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        };
+        for len in [0, 1, 7, 8, 9, 63, 64, 65, 767, 768, 1031] {
+            let a: Vec<f32> = (0..len).map(|_| next()).collect();
+            let b: Vec<f32> = (0..len).map(|_| next()).collect();
+            assert_eq!(
+                dot_f64(&a, &b).to_bits(),
+                dot_f64_portable(&a, &b).to_bits(),
+                "len {len}"
+            );
         }
     }
 
