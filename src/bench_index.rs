@@ -60,6 +60,36 @@ pub struct AgreementReport {
     pub rows: Vec<AgreementRow>,
 }
 
+/// One row given on the command line: `NAME:key=value,...` over the default settings, keys
+/// as in `[engine.index]`, plus `f16=true|false`.
+pub fn parse_variant(text: &str) -> Result<(String, IndexParams, bool), String> {
+    let (name, sets) = text
+        .split_once(':')
+        .ok_or_else(|| format!("{text:?}: expected NAME:key=value,..."))?;
+    let mut fields = serde_json::to_value(IndexParams::default()).map_err(|e| e.to_string())?;
+    let mut f16 = false;
+    for set in sets.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+        let (key, value) = set
+            .split_once('=')
+            .ok_or_else(|| format!("{set:?}: expected key=value"))?;
+        let value: serde_json::Value = serde_json::from_str(value.trim())
+            .map_err(|_| format!("{key}: {value:?} is not a number or boolean"))?;
+        if key.trim() == "f16" {
+            f16 = value
+                .as_bool()
+                .ok_or_else(|| format!("f16: {value} is not true or false"))?;
+        } else if let Some(map) = fields.as_object_mut() {
+            map.insert(key.trim().to_string(), value);
+        }
+    }
+    let params: IndexParams =
+        serde_json::from_value(fields).map_err(|e| format!("{name:?}: {e}"))?;
+    params
+        .validate(Params::default().tau)
+        .map_err(|e| format!("{name:?}: {e}"))?;
+    Ok((name.trim().to_string(), params, f16))
+}
+
 /// The settings grid: the default, and one knob at a time around it.
 pub fn default_variants() -> Vec<(String, IndexParams, bool)> {
     let d = IndexParams::default();
@@ -117,6 +147,14 @@ pub fn default_variants() -> Vec<(String, IndexParams, bool)> {
             "band_width 0.1".into(),
             IndexParams {
                 band_width: 0.1,
+                ..d
+            },
+            false,
+        ),
+        (
+            "match_radius 0.1".into(),
+            IndexParams {
+                match_radius: 0.1,
                 ..d
             },
             false,

@@ -612,6 +612,10 @@ mod tests {
             ),
             ("[engine.index]\nlinks = 300\n", "engine.index.links"),
             (
+                "[engine.index]\nmatch_radius = 0.0\n",
+                "engine.index.match_radius",
+            ),
+            (
                 "[engine.index]\nquery_stride = 0\n",
                 "engine.index.query_stride",
             ),

@@ -159,6 +159,11 @@ enum BenchCommand {
         /// Only the default index settings (and their f16 row), not the whole grid.
         #[arg(long)]
         quick: bool,
+        /// Rows to run instead of the grid, each `NAME:key=value,...` over the default index
+        /// settings (`[engine.index]` keys, and `f16=true` to round vectors to f16 first),
+        /// e.g. `--variant "radius 0.05:match_radius=0.05"`. Repeatable.
+        #[arg(long = "variant")]
+        variants: Vec<String>,
     },
     /// Streams a synthetic corpus through the service's write path (in process, one episode
     /// per write): per-episode update time as the corpus grows, total time, peak memory.
@@ -188,6 +193,9 @@ enum BenchCommand {
         /// Every n-th frame of a new episode queries the graphs.
         #[arg(long, default_value_t = urvc::index::IndexParams::default().query_stride)]
         query_stride: usize,
+        /// Normalised time around a nominating query frame a pair is matched on (1 = all).
+        #[arg(long, default_value_t = urvc::index::IndexParams::default().match_radius)]
+        match_radius: f64,
         /// A fresh data directory [default: a temporary one, removed after].
         #[arg(long)]
         data_dir: Option<PathBuf>,
@@ -330,6 +338,10 @@ struct EngineArgs {
     /// hnsw: candidate episodes each query frame nominates (at least m).
     #[arg(long, default_value_t = urvc::index::IndexParams::default().episodes_per_query, help_heading = "hnsw engine")]
     index_episodes_per_query: usize,
+    /// hnsw: normalised time around the nominating query frames a nominated episode is
+    /// matched on (1 = all frames; as `engine.index.match_radius`).
+    #[arg(long, default_value_t = urvc::index::IndexParams::default().match_radius, help_heading = "hnsw engine")]
+    index_match_radius: f64,
     /// Beyond the paper: ρ becomes this quantile of the task's per-(frame, episode) best
     /// in-band similarities [default: off, ρ as given].
     #[arg(long, help_heading = "Options beyond the paper (off by default)")]
@@ -387,6 +399,7 @@ impl EngineArgs {
                 let index = urvc::index::IndexParams {
                     fit_frames: self.index_fit_frames,
                     episodes_per_query: self.index_episodes_per_query,
+                    match_radius: self.index_match_radius,
                     ..urvc::index::IndexParams::default()
                 };
                 urvc::correct::Engine::Hnsw {
@@ -853,11 +866,19 @@ fn run(cli: Cli) -> Result<()> {
                     top_m,
                     threads,
                     quick,
+                    variants: given,
                 },
         } => {
             let mut variants = urvc::bench_index::default_variants();
             if quick {
                 variants.truncate(2);
+            }
+            if !given.is_empty() {
+                variants = given
+                    .iter()
+                    .map(|v| urvc::bench_index::parse_variant(v))
+                    .collect::<Result<_, _>>()
+                    .map_err(|e| anyhow::anyhow!("--variant: {e}"))?;
             }
             let cfg = urvc::bench_index::AgreementConfig {
                 episodes,
@@ -909,6 +930,7 @@ fn run(cli: Cli) -> Result<()> {
                     proj_dim,
                     episodes_per_query,
                     query_stride,
+                    match_radius,
                     data_dir,
                 },
         } => {
@@ -920,6 +942,7 @@ fn run(cli: Cli) -> Result<()> {
             ec.index.proj_dim = proj_dim;
             ec.index.episodes_per_query = episodes_per_query;
             ec.index.query_stride = query_stride;
+            ec.index.match_radius = match_radius;
             let tmp;
             let a_data_dir_was_given = data_dir.is_some();
             let dir = match data_dir {

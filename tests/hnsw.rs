@@ -233,6 +233,36 @@ fn served_hnsw_labels_equal_batch_and_deletion_leaves_no_trace() {
     }
 }
 
+/// With `index.match_radius` below 1, each nominated pair is matched on the new episode's
+/// window only: the service still serves what batch computes with the same radius, and the
+/// radius is in effect (batch on whole episodes gives other labels).
+#[test]
+fn a_match_radius_matches_windows_in_the_service_as_in_batch() {
+    let tmp = tempdir();
+    let cfg = tmp.path().join("urvc.toml");
+    std::fs::write(&cfg, format!("{SERVE_CONFIG}match_radius = 0.15\n")).expect("config");
+    let cfg_arg = cfg.to_string_lossy().to_string();
+    let server = Server::start(tmp.path(), &[], &["--config", &cfg_arg]);
+    let all = serve_corpus();
+    for r in &all[..30] {
+        let (s, v) = server.post_one(r);
+        assert_eq!(s, 201, "{v}");
+    }
+    assert_eq!(engine_of(&server), "hnsw");
+    let order: Vec<String> = all[..30].iter().map(|r| r.episode_id.clone()).collect();
+    let mut args = BATCH_ARGS.to_vec();
+    args.extend(["--index-match-radius", "0.15"]);
+    assert_server_matches_batch(&server, tmp.path(), &all, &order, &args);
+    let recs: Vec<_> = all[..30].iter().collect();
+    let whole = batch_labels(tmp.path(), &recs, BATCH_ARGS);
+    assert!(
+        order
+            .iter()
+            .any(|id| server.labels(id).corrected != whole[id].corrected),
+        "a radius of 0.15 changed no label: the windows are not in effect"
+    );
+}
+
 /// `auto` stays exact below `engine.auto_switch_frames` and switches at it.
 #[test]
 fn auto_switches_at_the_configured_size() {

@@ -10,7 +10,9 @@
 //!
 //! Incremental = batch, exactly: a new episode `b` is matched against every stored episode
 //! `a` of its task with `match_pair(a, b)` — `a` the earlier-ingested, the same orientation
-//! the batch engine uses, so the f32 products are bit-identical. Only frames whose match
+//! the batch engine uses, so the f32 products are bit-identical. (With the hnsw engine, the
+//! earlier episodes its graphs nominate, each on the window of `b` that nominated it:
+//! `match_pair_rows`, which the batch hnsw engine calls with the same windows.) Only frames whose match
 //! lists changed (every frame of `b`, and each old frame that gained a representative in
 //! `b`; on deletion, each frame that had one in the deleted episode) get their corrected
 //! label recomputed; advantages are recomputed for the episodes holding those frames, then
@@ -26,10 +28,10 @@ use serde::Serialize;
 mod checkpoint;
 
 use crate::correct::advantage::{advantage, positive_labels};
-use crate::correct::exact::{match_pair, EpisodeView, MatchParams, PairMatches, PairScratch};
+use crate::correct::exact::{match_pair_rows, EpisodeView, MatchParams, PairMatches, PairScratch};
 use crate::correct::matches::Slot;
 use crate::correct::metrics::{self, TaskStats};
-use crate::index::{IndexParams, TaskIndex};
+use crate::index::{Candidate, IndexParams, TaskIndex};
 use crate::model::{check_task_dim, Episode, InputError, InputErrorKind, Labels, Params};
 use crate::store::{content_hash, Opened, Store, StoreError, StoredEpisode};
 
@@ -1136,8 +1138,12 @@ impl Writer {
         ts.poll_rebuilds();
         let slot = ts.members.len() as Slot;
         let n = episode.len();
-        let earlier: Vec<Slot> = match &ts.index {
-            None => ts.order.values().copied().collect(),
+        let earlier: Vec<Candidate> = match &ts.index {
+            None => ts
+                .order
+                .values()
+                .map(|&slot| Candidate { slot, rows: 0..n })
+                .collect(),
             Some(index) => index.candidates(EpisodeView {
                 embeddings: &episode.embeddings,
                 g,
@@ -1155,13 +1161,16 @@ impl Writer {
                 g,
                 dim: episode.dim,
             };
-            let views: Vec<EpisodeView<'_>> = earlier
+            let views: Vec<(EpisodeView<'_>, std::ops::Range<usize>)> = earlier
                 .iter()
-                .filter_map(|&s| ts.members[s as usize].as_ref())
-                .map(|m| EpisodeView {
-                    embeddings: &m.episode.embeddings,
-                    g: &m.g,
-                    dim: m.episode.dim,
+                .filter_map(|c| Some((ts.members[c.slot as usize].as_ref()?, c.rows.clone())))
+                .map(|(m, rows)| {
+                    let v = EpisodeView {
+                        embeddings: &m.episode.embeddings,
+                        g: &m.g,
+                        dim: m.episode.dim,
+                    };
+                    (v, rows)
                 })
                 .collect();
             match_against(&views, b, &self.mp, self.opts.threads, &mut self.scratch)
@@ -1169,10 +1178,12 @@ impl Writer {
         // The new episode's own frames: one representative per earlier episode, gathered in
         // ingest order, then stably sorted by similarity so that ties keep that order.
         let mut own: Vec<Vec<Kept>> = vec![Vec::new(); n];
+        let earlier: Vec<Slot> = earlier
+            .into_iter()
+            .filter(|c| ts.members[c.slot as usize].is_some())
+            .map(|c| c.slot)
+            .collect();
         for (&a, pair) in earlier.iter().zip(&pairs) {
-            if ts.members[a as usize].is_none() {
-                continue;
-            }
             for (list, rep) in own.iter_mut().zip(&pair.b_in_a) {
                 if let Some(r) = rep {
                     list.push(Kept {
@@ -1355,9 +1366,10 @@ impl Writer {
     }
 }
 
-/// Matches `b` against each of `earlier` (as `a`), on up to `threads` threads.
+/// Matches `b`, on the given frames, against each of `earlier` (as `a`), on up to
+/// `threads` threads.
 fn match_against(
-    earlier: &[EpisodeView<'_>],
+    earlier: &[(EpisodeView<'_>, std::ops::Range<usize>)],
     b: EpisodeView<'_>,
     mp: &MatchParams,
     threads: usize,
@@ -1369,7 +1381,10 @@ fn match_against(
     }
     if threads == 1 {
         let s = &mut scratch[0];
-        return earlier.iter().map(|&a| match_pair(a, b, mp, s)).collect();
+        return earlier
+            .iter()
+            .map(|(a, rows)| match_pair_rows(*a, b, rows.clone(), mp, s))
+            .collect();
     }
     // Each worker takes every `threads`-th episode; results are put back in order.
     let mut parts: Vec<Vec<(usize, PairMatches)>> = Vec::new();
@@ -1382,7 +1397,10 @@ fn match_against(
                 sc.spawn(move || {
                     (t..earlier.len())
                         .step_by(threads)
-                        .map(|i| (i, match_pair(earlier[i], b, mp, s)))
+                        .map(|i| {
+                            let (a, rows) = &earlier[i];
+                            (i, match_pair_rows(*a, b, rows.clone(), mp, s))
+                        })
                         .collect::<Vec<_>>()
                 })
             })

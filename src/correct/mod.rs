@@ -23,7 +23,7 @@ pub mod scaling;
 use std::collections::HashMap;
 
 use crate::model::{Episode, Labels, Params};
-use exact::{match_pair, EpisodeView, MatchParams, PairScratch};
+use exact::{match_pair_rows, EpisodeView, MatchParams, PairScratch};
 use matches::{corrected_weighted, select_matches, MatchState, Slot};
 use metrics::TaskStats;
 
@@ -204,9 +204,9 @@ pub fn correct_task(
     let mut done = 0u64;
     let n = views.len();
     let mut mp = MatchParams::for_params(params, opts.coverage_any);
-    let pair_list: Vec<(usize, usize)> = match opts.engine {
+    let pair_list: Vec<(usize, usize, std::ops::Range<usize>)> = match opts.engine {
         Engine::Exact => (0..n)
-            .flat_map(|a| (a + 1..n).map(move |b| (a, b)))
+            .flat_map(|a| (a + 1..n).map(move |b| (a, b, 0..usize::MAX)))
             .collect(),
         Engine::Hnsw {
             index: mut ip,
@@ -217,7 +217,7 @@ pub fn correct_task(
         }
     };
     let total = pair_list.len();
-    let pair_at = |k: usize| pair_list[k];
+    let pair_at = |k: usize| pair_list[k].clone();
     if refine.rho_quantile.is_some() {
         // ρ is known only once every similarity is: keep everything, scored exactly.
         mp.keep = -1.0;
@@ -256,8 +256,8 @@ pub fn correct_task(
     if threads == 1 {
         let mut scratch = PairScratch::default();
         for k in 0..total {
-            let (a, b) = pair_at(k);
-            let pair = match_pair(views[a], views[b], &mp, &mut scratch);
+            let (a, b, rows) = pair_at(k);
+            let pair = match_pair_rows(views[a], views[b], rows, &mp, &mut scratch);
             record(a, b, &pair);
         }
     } else {
@@ -277,8 +277,8 @@ pub fn correct_task(
                         if k >= total {
                             break;
                         }
-                        let (a, b) = pair_at(k);
-                        let pair = match_pair(views[a], views[b], mp, &mut scratch);
+                        let (a, b, rows) = pair_at(k);
+                        let pair = match_pair_rows(views[a], views[b], rows, mp, &mut scratch);
                         if tx.send((a, b, pair)).is_err() {
                             break;
                         }

@@ -71,6 +71,13 @@ pub struct IndexParams {
     /// Every `query_stride`-th frame of a new episode is a query (and its last frame):
     /// neighbouring frames nominate the same episodes.
     pub query_stride: usize,
+    /// How far (normalised time) from a query frame that nominated an earlier episode the
+    /// new episode's frames are matched against it. A nominated pair is matched on the new
+    /// episode's window `[min g_q − r, max g_q + r]` over its nominating query frames `q`,
+    /// not on all its frames: the frames far from every nominating query rarely have that
+    /// episode among their top m. 1 (what versions before this setting did) matches whole
+    /// episodes.
+    pub match_radius: f64,
     /// Every `insert_stride`-th frame of an episode is put in the graphs (and its last one):
     /// the graphs nominate episodes, and an episode's neighbouring frames are near-duplicates,
     /// so indexing fewer of them costs little recall and saves insert and search time.
@@ -91,6 +98,10 @@ impl Default for IndexParams {
             ef_search: 64,
             episodes_per_query: 32,
             query_stride: 3,
+            // Whole episodes: at 300 episodes a radius of 0.2 / 0.1 / 0.05 cost 0.03 / 0.05 /
+            // 0.06 of recall (bench/RESULTS.md), which the recall target cannot spare.
+            // Checkpoint manifests and recorded stats from before the key read as 1.
+            match_radius: 1.0,
             insert_stride: 2,
             fit_frames: 8192,
             rebuild_dead_share: 0.25,
@@ -133,6 +144,12 @@ impl IndexParams {
                 self.links
             ));
         }
+        if self.match_radius.is_nan() || self.match_radius <= 0.0 {
+            return Err(format!(
+                "index.match_radius must be positive (1 = whole episodes), got {}",
+                self.match_radius
+            ));
+        }
         if !(self.rebuild_dead_share > 0.0 && self.rebuild_dead_share <= 1.0) {
             return Err(format!(
                 "index.rebuild_dead_share must be in (0, 1], got {}",
@@ -145,6 +162,14 @@ impl IndexParams {
     fn bands(&self) -> usize {
         ((1.0 / self.band_width).ceil() as usize).max(1)
     }
+}
+
+/// An earlier episode the graphs nominate for a new one, and the new episode's frames to
+/// match it on (see [`IndexParams::match_radius`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Candidate {
+    pub slot: Slot,
+    pub rows: std::ops::Range<usize>,
 }
 
 /// A frame as a graph holds it.
@@ -229,10 +254,31 @@ pub struct IndexStats {
     /// The settings the graphs run with, and the task size the engine switched at: what an
     /// export of a past version needs to recompute these labels the same way. Absent from
     /// stats recorded before they were added.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "recorded_params"
+    )]
     pub params: Option<IndexParams>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub switch_frames: Option<usize>,
+}
+
+/// Settings as recorded in a past version's stats. Those recorded before
+/// `match_radius` existed matched whole episodes (radius 1), not today's default.
+fn recorded_params<'de, D>(d: D) -> Result<Option<IndexParams>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+{
+    let Some(mut v) = Option::<serde_json::Value>::deserialize(d)? else {
+        return Ok(None);
+    };
+    if let Some(map) = v.as_object_mut() {
+        map.entry("match_radius").or_insert(serde_json::json!(1.0));
+    }
+    serde_json::from_value(v)
+        .map(Some)
+        .map_err(serde::de::Error::custom)
 }
 
 impl TaskIndex {
@@ -531,14 +577,18 @@ impl TaskIndex {
 
     /// The live indexed episodes nominated as holding representatives of `view`'s frames,
     /// in slot order. With no more live episodes than a query nominates, every one is.
-    pub fn candidates(&self, view: EpisodeView<'_>) -> Vec<Slot> {
+    pub fn candidates(&self, view: EpisodeView<'_>) -> Vec<Candidate> {
         let c = self.params.episodes_per_query;
+        let n = view.len();
         if self.live_count <= c {
-            return self.live_slots();
+            return self
+                .live_slots()
+                .into_iter()
+                .map(|slot| Candidate { slot, rows: 0..n })
+                .collect();
         }
         let mut y = Vec::new();
         self.proj.project(view.embeddings, &mut y);
-        let n = view.len();
         let mut queries: Vec<usize> = (0..n).step_by(self.params.query_stride).collect();
         if n > 0 && queries.last() != Some(&(n - 1)) {
             queries.push(n - 1);
@@ -548,10 +598,27 @@ impl TaskIndex {
             .par_iter()
             .map(|&k| self.nominate(&y[k * p..(k + 1) * p], view.g[k]))
             .collect();
-        let mut all: Vec<Slot> = found.into_iter().flatten().collect();
-        all.sort_unstable();
-        all.dedup();
-        all
+        // Per nominated episode, the first and last query frame that nominated it.
+        let mut span: HashMap<Slot, (usize, usize)> = HashMap::new();
+        for (&q, slots) in queries.iter().zip(&found) {
+            for &s in slots {
+                let e = span.entry(s).or_insert((q, q));
+                e.0 = e.0.min(q);
+                e.1 = e.1.max(q);
+            }
+        }
+        let r = self.params.match_radius;
+        let mut out: Vec<Candidate> = span
+            .into_iter()
+            .map(|(slot, (first, last))| {
+                let (from, to) = (view.g[first] - r, view.g[last] + r);
+                let lo = view.g.partition_point(|&x| x < from);
+                let hi = lo + view.g[lo..].partition_point(|&x| x <= to);
+                Candidate { slot, rows: lo..hi }
+            })
+            .collect();
+        out.sort_unstable_by_key(|c| c.slot);
+        out
     }
 
     fn live_slots(&self) -> Vec<Slot> {
@@ -647,29 +714,34 @@ pub fn fit_projection(views: &[EpisodeView<'_>], params: &IndexParams) -> Projec
     Projection::fit(&sample, dim, params.proj_dim)
 }
 
-/// The episode pairs `(a, b)`, `a < b`, that the `hnsw` engine matches for a task whose
-/// episodes are `views` in ingest order — exactly as the service adds them one at a time:
-/// every earlier episode until the task holds `switch_frames` frames, then the graphs are
-/// built (the projection fitted on the episodes so far) and each later episode is matched
-/// against the earlier ones its frames nominate.
+/// The episode pairs `(a, b, rows)`, `a < b`, that the `hnsw` engine matches for a task
+/// whose episodes are `views` in ingest order, `rows` being `b`'s frames to match — exactly
+/// as the service adds them one at a time: every earlier episode on all frames until the task
+/// holds `switch_frames` frames, then the graphs are built (the projection fitted on the
+/// episodes so far) and each later episode is matched against the earlier ones its frames
+/// nominate.
 pub fn candidate_pairs(
     views: &[EpisodeView<'_>],
     tau: f64,
     keep: f64,
     params: &IndexParams,
     switch_frames: usize,
-) -> Vec<(usize, usize)> {
+) -> Vec<(usize, usize, std::ops::Range<usize>)> {
     let mut index: Option<TaskIndex> = None;
     let mut frames = 0usize;
     let mut out = Vec::new();
     for (b, v) in views.iter().enumerate() {
         match index.as_mut() {
             Some(ix) => {
-                out.extend(ix.candidates(*v).into_iter().map(|a| (a as usize, b)));
+                out.extend(
+                    ix.candidates(*v)
+                        .into_iter()
+                        .map(|c| (c.slot as usize, b, c.rows)),
+                );
                 ix.insert_episode(b as Slot, *v);
             }
             None => {
-                out.extend((0..b).map(|a| (a, b)));
+                out.extend((0..b).map(|a| (a, b, 0..v.len())));
                 frames += v.len();
                 if frames >= switch_frames {
                     let so_far: Vec<(Slot, EpisodeView<'_>)> = views[..=b]
@@ -749,7 +821,7 @@ mod tests {
         for s in 0..12 {
             if let Some(v) = view(s) {
                 let c = index.candidates(v);
-                assert!(!c.iter().any(|x| [1, 4, 7].contains(x)), "{c:?}");
+                assert!(!c.iter().any(|x| [1, 4, 7].contains(&x.slot)), "{c:?}");
             }
         }
         index.finish_rebuilds(&view);
