@@ -711,10 +711,29 @@ struct Member {
     num_matches: Vec<u32>,
     advantage: Vec<f64>,
     best_kept: Vec<f64>,
+    /// What it adds to its task's stats, as of its current labels.
+    sums: metrics::EpisodeSums,
     info: Arc<EpisodeInfo>,
 }
 
+/// Above this many frames carrying `progress_true`, a task's ground-truth Spearmans (which
+/// rank every frame) are computed on each write over an even sample of its episodes; the
+/// stats say over how many frames (`spearman_frames`). ~20 ms of sorting here.
+const GROUND_TRUTH_RANK_FRAMES: usize = 100_000;
+
 impl Member {
+    fn metrics_view(&self) -> metrics::EpisodeView<'_> {
+        metrics::EpisodeView {
+            g: &self.g,
+            corrected: &self.corrected,
+            advantage: &self.advantage,
+            num_matches: &self.num_matches,
+            best_kept: &self.best_kept,
+            best_any: None,
+            progress_true: self.episode.progress_true.as_deref(),
+        }
+    }
+
     /// A member whose labels are not computed yet (its frames are then marked dirty).
     fn new(stored: StoredEpisode) -> Self {
         let info = Arc::new(info_of(&stored));
@@ -726,6 +745,7 @@ impl Member {
             num_matches: vec![0; n],
             advantage: vec![0.0; n],
             best_kept: vec![f64::NEG_INFINITY; n],
+            sums: metrics::EpisodeSums::default(),
             episode,
             g,
             seq,
@@ -1448,6 +1468,7 @@ fn relabel(
     version: u64,
     threads: usize,
 ) -> TaskSnapshot {
+    let t0 = Instant::now();
     let dirty: Vec<(Slot, Vec<u32>)> = std::mem::take(&mut ts.dirty)
         .into_iter()
         .filter(|(s, _)| ts.members[*s as usize].is_some())
@@ -1537,8 +1558,10 @@ fn relabel(
     for slot in std::mem::take(&mut ts.dirty_episodes) {
         if let Some(m) = ts.members[slot as usize].as_mut() {
             m.advantage = advantage(&m.corrected, params.horizon);
+            m.sums = metrics::episode_sums(&m.metrics_view(), params);
         }
     }
+    let t_frames = t0.elapsed();
     let members: Vec<&Member> = ts
         .order
         .values()
@@ -1546,6 +1569,7 @@ fn relabel(
         .collect();
     let advs: Vec<&[f64]> = members.iter().map(|m| m.advantage.as_slice()).collect();
     let positive = positive_labels(&advs, params.positive_frac);
+    let t_positive = t0.elapsed();
     let labels: Vec<Labels> = members
         .iter()
         .zip(positive)
@@ -1561,20 +1585,25 @@ fn relabel(
             num_matches: m.num_matches.clone(),
         })
         .collect();
-    let views: Vec<metrics::EpisodeView<'_>> = labels
+    let t_labels = t0.elapsed();
+    let sums: Vec<&metrics::EpisodeSums> = members.iter().map(|m| &m.sums).collect();
+    let with_truth: Vec<&Member> = members
         .iter()
-        .zip(&members)
-        .map(|(l, m)| metrics::EpisodeView {
-            g: &l.g,
-            corrected: &l.corrected,
-            advantage: &l.advantage,
-            num_matches: &l.num_matches,
-            best_kept: &m.best_kept,
-            best_any: None,
-            progress_true: m.episode.progress_true.as_deref(),
-        })
+        .copied()
+        .filter(|m| m.episode.progress_true.is_some())
         .collect();
-    let mut stats = metrics::task_stats(task, &views, params, version);
+    let truth_frames: usize = with_truth.iter().map(|m| m.g.len()).sum();
+    // Ranking every frame on every write is O(N log N): past the limit, an even sample of
+    // the episodes (the same ones from one write to the next while the task grows slowly).
+    let step = truth_frames.div_ceil(GROUND_TRUTH_RANK_FRAMES).max(1);
+    let sampled: Vec<metrics::EpisodeView<'_>> = with_truth
+        .iter()
+        .step_by(step)
+        .map(|m| m.metrics_view())
+        .collect();
+    let spearmans = metrics::global_spearmans(&sampled.iter().collect::<Vec<_>>());
+    let mut stats = metrics::aggregate(task, &sums, &spearmans, params, version);
+    let t_stats = t0.elapsed();
     stats.engine = Some(if ts.index.is_some() { "hnsw" } else { "exact" }.to_string());
     stats.index = ts.index.as_ref().map(TaskIndex::stats);
     let labels = labels
@@ -1592,6 +1621,16 @@ fn relabel(
             )
         })
         .collect();
+    tracing::debug!(
+        task,
+        version,
+        frames_ms = t_frames.as_secs_f64() * 1e3,
+        positive_ms = (t_positive - t_frames).as_secs_f64() * 1e3,
+        labels_ms = (t_labels - t_positive).as_secs_f64() * 1e3,
+        stats_ms = (t_stats - t_labels).as_secs_f64() * 1e3,
+        entries_ms = (t0.elapsed() - t_stats).as_secs_f64() * 1e3,
+        "relabelled"
+    );
     TaskSnapshot {
         task: task.to_string(),
         version,

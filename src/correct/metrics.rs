@@ -36,6 +36,10 @@ pub struct GroundTruth {
     pub spearman_corrected: Option<f64>,
     /// Spearman of `g` with true progress: the baseline `ĝ` must beat.
     pub spearman_time: Option<f64>,
+    /// The frames the two Spearmans are over: all of them, except in a service task too
+    /// large to rank on every write, where they are over an even sample of its episodes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub spearman_frames: Option<usize>,
     /// Mean per-episode Spearman of `ĝ` with true progress (value-order correlation).
     pub voc_corrected: Option<f64>,
     pub voc_time: Option<f64>,
@@ -102,98 +106,139 @@ pub fn task_stats(
     params: &Params,
     corpus_version: u64,
 ) -> TaskStats {
-    let frames: usize = episodes.iter().map(|e| e.g.len()).sum();
-    let nf = frames.max(1) as f64;
-    let mut coverage = BTreeMap::new();
-    let have_any = !episodes.is_empty() && episodes.iter().all(|e| e.best_any.is_some());
-    for x in coverage_thresholds(params.rho) {
-        let xf = x as f32;
-        let band = episodes
-            .iter()
-            .flat_map(|e| e.best_kept.iter())
-            .filter(|&&s| s >= x)
-            .count();
-        coverage.insert(
-            format!("coverage_band@{}", threshold_key(x)),
-            (frames > 0).then(|| band as f64 / nf),
-        );
-        let any = have_any.then(|| {
-            episodes
-                .iter()
-                .flat_map(|e| e.best_any.unwrap_or_default().iter())
-                .filter(|&&s| s >= xf)
-                .count() as f64
-                / nf
-        });
-        coverage.insert(format!("coverage_any@{}", threshold_key(x)), any);
-    }
+    let sums: Vec<EpisodeSums> = episodes.iter().map(|e| episode_sums(e, params)).collect();
+    let refs: Vec<&EpisodeSums> = sums.iter().collect();
+    let with_truth: Vec<&EpisodeView<'_>> = episodes
+        .iter()
+        .filter(|e| e.progress_true.is_some())
+        .collect();
+    aggregate(
+        task,
+        &refs,
+        &global_spearmans(&with_truth),
+        params,
+        corpus_version,
+    )
+}
 
-    let mut rough_sum = 0.0;
-    let mut rough_n = 0usize;
-    for e in episodes {
-        for w in e.corrected.windows(3) {
-            rough_sum += (w[2] - 2.0 * w[1] + w[0]).abs();
-            rough_n += 1;
+/// What one episode adds to its task's stats. Every §3 metric is a sum over frames or a
+/// ratio of such sums, except the two all-frame Spearmans of the ground truth
+/// ([`global_spearmans`]); so a task's stats are [`aggregate`] over its episodes' sums, and a
+/// corpus that changes recomputes only the sums of the episodes whose labels changed.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct EpisodeSums {
+    frames: u64,
+    /// Frames at or above each of [`coverage_thresholds`]`(ρ)`, in that order.
+    coverage_band: Vec<u64>,
+    coverage_any: Option<Vec<u64>>,
+    rough_sum: f64,
+    rough_n: u64,
+    neg: u64,
+    abs_correction: f64,
+    matches: u64,
+    /// Of `(ĝ, g)`, for `corr_time`.
+    moments: Moments,
+    truth: Option<TruthSums>,
+}
+
+/// Count, means and centred second moments of pairs `(x, y)`: merged exactly the way a
+/// parallel variance is (Chan et al.), so the Pearson of a union needs no second pass.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct Moments {
+    n: f64,
+    mean_x: f64,
+    mean_y: f64,
+    m2x: f64,
+    m2y: f64,
+    cxy: f64,
+}
+
+impl Moments {
+    fn of(x: &[f64], y: &[f64]) -> Self {
+        let n = x.len().min(y.len());
+        if n == 0 {
+            return Moments::default();
+        }
+        let mean_x = x[..n].iter().sum::<f64>() / n as f64;
+        let mean_y = y[..n].iter().sum::<f64>() / n as f64;
+        let (mut m2x, mut m2y, mut cxy) = (0.0, 0.0, 0.0);
+        for k in 0..n {
+            let (dx, dy) = (x[k] - mean_x, y[k] - mean_y);
+            m2x += dx * dx;
+            m2y += dy * dy;
+            cxy += dx * dy;
+        }
+        Moments {
+            n: n as f64,
+            mean_x,
+            mean_y,
+            m2x,
+            m2y,
+            cxy,
         }
     }
-    let all_g: Vec<f64> = episodes.iter().flat_map(|e| e.g.iter().copied()).collect();
-    let all_c: Vec<f64> = episodes
-        .iter()
-        .flat_map(|e| e.corrected.iter().copied())
-        .collect();
-    let neg = episodes
-        .iter()
-        .flat_map(|e| e.advantage.iter())
-        .filter(|&&r| r < NEG_ADV)
-        .count();
-    let abs_corr: f64 = all_g.iter().zip(&all_c).map(|(g, c)| (c - g).abs()).sum();
-    let matches: u64 = episodes
-        .iter()
-        .flat_map(|e| e.num_matches.iter())
-        .map(|&m| u64::from(m))
-        .sum();
 
-    TaskStats {
-        task: task.to_string(),
-        episodes: episodes.len(),
-        frames,
-        corpus_version,
-        coverage,
-        roughness: (rough_n > 0).then(|| rough_sum / rough_n as f64),
-        neg_adv_frac: neg as f64 / nf,
-        corr_time: pearson(&all_c, &all_g),
-        mean_abs_correction: abs_corr / nf,
-        mean_matches: matches as f64 / nf,
-        ground_truth: ground_truth(episodes, params.horizon),
-        params: *params,
-        diagnostics: None,
-        engine: None,
-        index: None,
+    fn merge(&mut self, o: &Moments) {
+        if o.n == 0.0 {
+            return;
+        }
+        if self.n == 0.0 {
+            *self = *o;
+            return;
+        }
+        let n = self.n + o.n;
+        let (dx, dy) = (o.mean_x - self.mean_x, o.mean_y - self.mean_y);
+        let w = self.n * o.n / n;
+        self.m2x += o.m2x + dx * dx * w;
+        self.m2y += o.m2y + dy * dy * w;
+        self.cxy += o.cxy + dx * dy * w;
+        self.mean_x += dx * o.n / n;
+        self.mean_y += dy * o.n / n;
+        self.n = n;
+    }
+
+    fn pearson(&self) -> Option<f64> {
+        if self.n < 2.0 {
+            return None;
+        }
+        let d = (self.m2x * self.m2y).sqrt();
+        (d > 0.0 && d.is_finite()).then(|| self.cxy / d)
     }
 }
 
-fn ground_truth(episodes: &[EpisodeView<'_>], h: f64) -> Option<GroundTruth> {
-    let with: Vec<(&EpisodeView<'_>, &[f64])> = episodes
+/// One episode's part of the ground-truth measures.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct TruthSums {
+    frames: u64,
+    voc_corrected: Option<f64>,
+    voc_time: Option<f64>,
+    abs_corrected: f64,
+    abs_time: f64,
+    tp: u64,
+    fp: u64,
+    fneg: u64,
+}
+
+/// An episode's sums (see [`EpisodeSums`]).
+pub fn episode_sums(e: &EpisodeView<'_>, params: &Params) -> EpisodeSums {
+    let thresholds = coverage_thresholds(params.rho);
+    let coverage_band = thresholds
         .iter()
-        .filter_map(|e| e.progress_true.map(|p| (e, p)))
+        .map(|&x| e.best_kept.iter().filter(|&&s| s >= x).count() as u64)
         .collect();
-    if with.is_empty() {
-        return None;
+    let coverage_any = e.best_any.map(|any| {
+        thresholds
+            .iter()
+            .map(|&x| any.iter().filter(|&&s| s >= x as f32).count() as u64)
+            .collect()
+    });
+    let mut rough_sum = 0.0;
+    for w in e.corrected.windows(3) {
+        rough_sum += (w[2] - 2.0 * w[1] + w[0]).abs();
     }
-    let (mut p_all, mut c_all, mut g_all) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut voc_c, mut voc_g) = (Vec::new(), Vec::new());
-    let (mut tp, mut fp, mut fneg) = (0usize, 0usize, 0usize);
-    for (e, p) in &with {
-        p_all.extend_from_slice(p);
-        c_all.extend_from_slice(e.corrected);
-        g_all.extend_from_slice(e.g);
-        if let Some(s) = spearman(e.corrected, p) {
-            voc_c.push(s);
-        }
-        if let Some(s) = spearman(e.g, p) {
-            voc_g.push(s);
-        }
-        let true_r = advantage(p, h);
+    let truth = e.progress_true.map(|p| {
+        let true_r = advantage(p, params.horizon);
+        let (mut tp, mut fp, mut fneg) = (0, 0, 0);
         for (r, t) in e.advantage.iter().zip(&true_r) {
             match (*r < NEG_ADV, *t < NEG_ADV) {
                 (true, true) => tp += 1,
@@ -202,27 +247,144 @@ fn ground_truth(episodes: &[EpisodeView<'_>], h: f64) -> Option<GroundTruth> {
                 (false, false) => {}
             }
         }
+        TruthSums {
+            frames: p.len() as u64,
+            voc_corrected: spearman(e.corrected, p),
+            voc_time: spearman(e.g, p),
+            abs_corrected: e.corrected.iter().zip(p).map(|(c, p)| (c - p).abs()).sum(),
+            abs_time: e.g.iter().zip(p).map(|(g, p)| (g - p).abs()).sum(),
+            tp,
+            fp,
+            fneg,
+        }
+    });
+    EpisodeSums {
+        frames: e.g.len() as u64,
+        coverage_band,
+        coverage_any,
+        rough_sum,
+        rough_n: e.corrected.len().saturating_sub(2) as u64,
+        neg: e.advantage.iter().filter(|&&r| r < NEG_ADV).count() as u64,
+        abs_correction: e
+            .g
+            .iter()
+            .zip(e.corrected)
+            .map(|(g, c)| (c - g).abs())
+            .sum(),
+        matches: e.num_matches.iter().map(|&m| u64::from(m)).sum(),
+        moments: Moments::of(e.corrected, e.g),
+        truth,
     }
-    let n = p_all.len().max(1) as f64;
-    let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+}
+
+/// The all-frame Spearmans of the ground truth, over `episodes` (those carrying
+/// `progress_true`): of `ĝ` with `p` and of `g` with `p`, and the frames they span.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Spearmans {
+    pub corrected: Option<f64>,
+    pub time: Option<f64>,
+    pub frames: usize,
+}
+
+/// [`Spearmans`] over `episodes`' frames (three sorts of all of them).
+pub fn global_spearmans(episodes: &[&EpisodeView<'_>]) -> Spearmans {
+    let (mut p_all, mut c_all, mut g_all) = (Vec::new(), Vec::new(), Vec::new());
+    for e in episodes {
+        if let Some(p) = e.progress_true {
+            p_all.extend_from_slice(p);
+            c_all.extend_from_slice(e.corrected);
+            g_all.extend_from_slice(e.g);
+        }
+    }
+    if p_all.is_empty() {
+        return Spearmans::default();
+    }
+    let rp = ranks(&p_all);
+    Spearmans {
+        corrected: pearson(&ranks(&c_all), &rp),
+        time: pearson(&ranks(&g_all), &rp),
+        frames: p_all.len(),
+    }
+}
+
+/// A task's stats from its episodes' sums (in ingest order) and the ground truth's
+/// all-frame Spearmans.
+pub fn aggregate(
+    task: &str,
+    episodes: &[&EpisodeSums],
+    spearmans: &Spearmans,
+    params: &Params,
+    corpus_version: u64,
+) -> TaskStats {
+    let thresholds = coverage_thresholds(params.rho);
+    let frames: u64 = episodes.iter().map(|e| e.frames).sum();
+    let nf = frames.max(1) as f64;
+    let have_any = !episodes.is_empty() && episodes.iter().all(|e| e.coverage_any.is_some());
+    let mut coverage = BTreeMap::new();
+    for (i, &x) in thresholds.iter().enumerate() {
+        let band: u64 = episodes.iter().filter_map(|e| e.coverage_band.get(i)).sum();
+        coverage.insert(
+            format!("coverage_band@{}", threshold_key(x)),
+            (frames > 0).then(|| band as f64 / nf),
+        );
+        let any = have_any.then(|| {
+            episodes
+                .iter()
+                .filter_map(|e| e.coverage_any.as_ref()?.get(i))
+                .sum::<u64>() as f64
+                / nf
+        });
+        coverage.insert(format!("coverage_any@{}", threshold_key(x)), any);
+    }
+    let mut moments = Moments::default();
+    let (mut rough_sum, mut rough_n, mut neg, mut abs_corr, mut matches) = (0.0, 0, 0, 0.0, 0);
+    for e in episodes {
+        moments.merge(&e.moments);
+        rough_sum += e.rough_sum;
+        rough_n += e.rough_n;
+        neg += e.neg;
+        abs_corr += e.abs_correction;
+        matches += e.matches;
+    }
+    TaskStats {
+        task: task.to_string(),
+        episodes: episodes.len(),
+        frames: frames as usize,
+        corpus_version,
+        coverage,
+        roughness: (rough_n > 0).then(|| rough_sum / rough_n as f64),
+        neg_adv_frac: neg as f64 / nf,
+        corr_time: moments.pearson(),
+        mean_abs_correction: abs_corr / nf,
+        mean_matches: matches as f64 / nf,
+        ground_truth: ground_truth(episodes, spearmans),
+        params: *params,
+        diagnostics: None,
+        engine: None,
+        index: None,
+    }
+}
+
+fn ground_truth(episodes: &[&EpisodeSums], spearmans: &Spearmans) -> Option<GroundTruth> {
+    let with: Vec<&TruthSums> = episodes.iter().filter_map(|e| e.truth.as_ref()).collect();
+    if with.is_empty() {
+        return None;
+    }
+    let frames: u64 = with.iter().map(|t| t.frames).sum();
+    let n = frames.max(1) as f64;
+    let mean = |v: Vec<f64>| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+    let (tp, fp, fneg) = with
+        .iter()
+        .fold((0, 0, 0), |(a, b, c), t| (a + t.tp, b + t.fp, c + t.fneg));
     Some(GroundTruth {
         episodes: with.len(),
-        spearman_corrected: spearman(&c_all, &p_all),
-        spearman_time: spearman(&g_all, &p_all),
-        voc_corrected: mean(&voc_c),
-        voc_time: mean(&voc_g),
-        mae_corrected: c_all
-            .iter()
-            .zip(&p_all)
-            .map(|(c, p)| (c - p).abs())
-            .sum::<f64>()
-            / n,
-        mae_time: g_all
-            .iter()
-            .zip(&p_all)
-            .map(|(g, p)| (g - p).abs())
-            .sum::<f64>()
-            / n,
+        spearman_corrected: spearmans.corrected,
+        spearman_time: spearmans.time,
+        spearman_frames: Some(spearmans.frames),
+        voc_corrected: mean(with.iter().filter_map(|t| t.voc_corrected).collect()),
+        voc_time: mean(with.iter().filter_map(|t| t.voc_time).collect()),
+        mae_corrected: with.iter().map(|t| t.abs_corrected).sum::<f64>() / n,
+        mae_time: with.iter().map(|t| t.abs_time).sum::<f64>() / n,
         regression_precision: (tp + fp > 0).then(|| tp as f64 / (tp + fp) as f64),
         regression_recall: (tp + fneg > 0).then(|| tp as f64 / (tp + fneg) as f64),
     })
@@ -297,6 +459,90 @@ mod tests {
         assert_eq!(threshold_key(0.9), "0.90");
         assert_eq!(coverage_thresholds(0.9).len(), 2);
         assert_eq!(coverage_thresholds(0.85).len(), 3);
+    }
+
+    /// Stats summed per episode equal the all-frame formulas of SPEC §3 computed directly.
+    #[test]
+    fn per_episode_sums_give_the_all_frame_metrics() {
+        let mut x = 0x2545_F491_4F6C_DD1Du64;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let lens = [1usize, 2, 7, 30];
+        let data: Vec<[Vec<f64>; 5]> = lens
+            .iter()
+            .map(|&n| {
+                let g: Vec<f64> = (1..=n).map(|k| k as f64 / n as f64).collect();
+                let c: Vec<f64> = g.iter().map(|v| v + 0.2 * next() - 0.1).collect();
+                let r: Vec<f64> = (0..n).map(|_| 0.1 * next() - 0.05).collect();
+                let kept: Vec<f64> = (0..n).map(|_| 0.85 + 0.15 * next()).collect();
+                let p: Vec<f64> = g.iter().map(|v| v * v).collect();
+                [g, c, r, kept, p]
+            })
+            .collect();
+        let matches: Vec<Vec<u32>> = lens.iter().map(|&n| (0..n as u32).collect()).collect();
+        let views: Vec<EpisodeView<'_>> = data
+            .iter()
+            .zip(&matches)
+            .map(|(d, m)| EpisodeView {
+                g: &d[0],
+                corrected: &d[1],
+                advantage: &d[2],
+                num_matches: m,
+                best_kept: &d[3],
+                best_any: None,
+                progress_true: Some(&d[4]),
+            })
+            .collect();
+        let params = Params::default();
+        let st = task_stats("t", &views, &params, 3);
+        let flat = |i: usize| -> Vec<f64> { data.iter().flat_map(|d| d[i].clone()).collect() };
+        let (g, c, r, kept, p) = (flat(0), flat(1), flat(2), flat(3), flat(4));
+        let n = g.len() as f64;
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        assert_eq!(st.frames, g.len());
+        assert!(close(st.corr_time.unwrap(), pearson(&c, &g).unwrap()));
+        let rough: Vec<f64> = data
+            .iter()
+            .flat_map(|d| {
+                d[1].windows(3)
+                    .map(|w| (w[2] - 2.0 * w[1] + w[0]).abs())
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        assert!(close(
+            st.roughness.unwrap(),
+            rough.iter().sum::<f64>() / rough.len() as f64
+        ));
+        assert!(close(
+            st.neg_adv_frac,
+            r.iter().filter(|&&v| v < NEG_ADV).count() as f64 / n
+        ));
+        let mac = g.iter().zip(&c).map(|(g, c)| (c - g).abs()).sum::<f64>() / n;
+        assert!(close(st.mean_abs_correction, mac));
+        let cov = kept.iter().filter(|&&s| s >= 0.955).count() as f64 / n;
+        assert!(close(st.coverage["coverage_band@0.955"].unwrap(), cov));
+        assert_eq!(st.coverage["coverage_any@0.955"], None);
+        let gt = st.ground_truth.unwrap();
+        assert!(close(
+            gt.spearman_corrected.unwrap(),
+            spearman(&c, &p).unwrap()
+        ));
+        assert_eq!(gt.spearman_frames, Some(g.len()));
+        let mae = c.iter().zip(&p).map(|(c, p)| (c - p).abs()).sum::<f64>() / n;
+        assert!(close(gt.mae_corrected, mae));
+        // Episodes of fewer than two frames have no Spearman of their own.
+        let vocs: Vec<f64> = views
+            .iter()
+            .filter_map(|v| spearman(v.corrected, v.progress_true.unwrap()))
+            .collect();
+        assert!(close(
+            gt.voc_corrected.unwrap(),
+            vocs.iter().sum::<f64>() / vocs.len() as f64
+        ));
     }
 
     #[test]

@@ -337,6 +337,58 @@ pub fn assert_server_matches_batch(
         let served = server.labels(id);
         assert_labels_match(&served, &batch[id]);
     }
+    assert_stats_match_batch(server, tmp, &records, engine_args);
+}
+
+/// The §3 metrics (and ground-truth measures) each task's `/v1/stats` serves equal what
+/// `urvc stats` prints for the same episodes in ingest order: the service keeps per-episode
+/// sums and updates only those whose labels changed, batch sums them all.
+pub fn assert_stats_match_batch(
+    server: &Server,
+    tmp: &Path,
+    records: &[&EpisodeRecord],
+    engine_args: &[&str],
+) {
+    if records.is_empty() {
+        return;
+    }
+    let input = tmp.join("stats-in.jsonl");
+    std::fs::File::create(&input)
+        .and_then(|mut f| f.write_all(&ndjson(records)))
+        .expect("write stats input");
+    let out = Command::new(BIN)
+        .args(["stats", "--input"])
+        .arg(&input)
+        .args(engine_args)
+        .output()
+        .expect("run urvc stats");
+    assert!(
+        out.status.success(),
+        "urvc stats failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for line in String::from_utf8_lossy(&out.stdout).lines() {
+        let batch: Value = serde_json::from_str(line).expect("stats line");
+        let task = batch["task"].as_str().expect("task");
+        let (s, served) = server.get(&format!("/v1/stats?task={task}"));
+        assert_eq!(s, 200, "{served}");
+        let keys: Vec<&String> = batch
+            .as_object()
+            .expect("stats object")
+            .keys()
+            // Not the run's bookkeeping, nor `coverage_any` (the service never computes the
+            // unbanded products it needs).
+            .filter(|k| {
+                !matches!(
+                    k.as_str(),
+                    "corpus_version" | "params" | "diagnostics" | "engine" | "index"
+                ) && !k.starts_with("coverage_any@")
+            })
+            .collect();
+        for k in keys {
+            assert_eq!(served[k], batch[k], "task {task}: {k}");
+        }
+    }
 }
 
 /// A fresh temporary directory for one test.
