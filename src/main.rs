@@ -11,6 +11,12 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use urvc::bench::{bench_exact, ExactBenchConfig};
+
+/// mimalloc rather than glibc's malloc: the writer allocates per-pair results on its matching
+/// threads and frees them on its own. `urvc bench scale --episodes 1000` peaked at 1,602 MiB
+/// with glibc, 1,423 MiB with `MALLOC_ARENA_MAX=2`, 1,098 MiB with mimalloc.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use urvc::correct::scaling::scaling_study;
 use urvc::correct::{correct_corpus, CorrectError, RunOptions};
 use urvc::model::{read_jsonl, Episode, Params, ReadError};
