@@ -96,7 +96,9 @@ impl Default for IndexParams {
             links: 12,
             ef_construction: 48,
             ef_search: 64,
-            episodes_per_query: 32,
+            // At 1,000 episodes 32 nominations per query frame reached a recall of 0.932
+            // and 64 reached 0.975 (target 0.95; bench/RESULTS.md).
+            episodes_per_query: 64,
             query_stride: 3,
             // Whole episodes: at 300 episodes a radius of 0.2 / 0.1 / 0.05 cost 0.03 / 0.05 /
             // 0.06 of recall (bench/RESULTS.md), which the recall target cannot spare.
