@@ -233,14 +233,12 @@ fn served_hnsw_labels_equal_batch_and_deletion_leaves_no_trace() {
     }
 }
 
-/// With `index.match_radius` below 1, each nominated pair is matched on the new episode's
-/// window only: the service still serves what batch computes with the same radius, and the
-/// radius is in effect (batch on whole episodes gives other labels).
-#[test]
-fn a_match_radius_matches_windows_in_the_service_as_in_batch() {
+/// A server on `config` that has taken the first 30 episodes of [`serve_corpus`] one at a
+/// time, past the switch to hnsw.
+fn serve_thirty(config: &str) -> (tempfile::TempDir, Server, Vec<urvc::model::EpisodeRecord>) {
     let tmp = tempdir();
     let cfg = tmp.path().join("urvc.toml");
-    std::fs::write(&cfg, format!("{SERVE_CONFIG}match_radius = 0.15\n")).expect("config");
+    std::fs::write(&cfg, config).expect("config");
     let cfg_arg = cfg.to_string_lossy().to_string();
     let server = Server::start(tmp.path(), &[], &["--config", &cfg_arg]);
     let all = serve_corpus();
@@ -249,6 +247,15 @@ fn a_match_radius_matches_windows_in_the_service_as_in_batch() {
         assert_eq!(s, 201, "{v}");
     }
     assert_eq!(engine_of(&server), "hnsw");
+    (tmp, server, all)
+}
+
+/// With `index.match_radius` below 1, each nominated pair is matched on the new episode's
+/// window only: the service still serves what batch computes with the same radius, and the
+/// radius is in effect (batch on whole episodes gives other labels).
+#[test]
+fn a_match_radius_matches_windows_in_the_service_as_in_batch() {
+    let (tmp, server, all) = serve_thirty(&format!("{SERVE_CONFIG}match_radius = 0.15\n"));
     let order: Vec<String> = all[..30].iter().map(|r| r.episode_id.clone()).collect();
     let mut args = BATCH_ARGS.to_vec();
     args.extend(["--index-match-radius", "0.15"]);
@@ -526,17 +533,7 @@ fn periodic_checkpoints_bound_what_a_crash_replays() {
 /// exact's, which differ, and which at 10^4 episodes would take hours).
 #[test]
 fn exports_of_past_hnsw_versions_recompute_what_was_served() {
-    let tmp = tempdir();
-    let cfg = tmp.path().join("urvc.toml");
-    std::fs::write(&cfg, SERVE_CONFIG).expect("config");
-    let cfg_arg = cfg.to_string_lossy().to_string();
-    let server = Server::start(tmp.path(), &[], &["--config", &cfg_arg]);
-    let all = serve_corpus();
-    for r in &all[..30] {
-        let (s, v) = server.post_one(r);
-        assert_eq!(s, 201, "{v}");
-    }
-    assert_eq!(engine_of(&server), "hnsw");
+    let (tmp, server, all) = serve_thirty(SERVE_CONFIG);
     let v30 = server.version();
     let served: Vec<_> = all[..30]
         .iter()

@@ -3,7 +3,6 @@
 
 mod service_support;
 
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
@@ -22,26 +21,6 @@ fn corpus(task: &str, progress_weight: f64, shared: f64, seed: u64) -> Vec<Episo
         shared,
         ..SynthConfig::default()
     })
-}
-
-/// `urvc stats` on `records` (in this order): the stats object of each task, by task.
-fn cli_stats(tmp: &std::path::Path, records: &[&EpisodeRecord]) -> Vec<Value> {
-    let input = tmp.join("stats-in.jsonl");
-    std::fs::write(&input, ndjson(records)).expect("write stats input");
-    let out = Command::new(BIN)
-        .args(["stats", "--input"])
-        .arg(&input)
-        .output()
-        .expect("run urvc stats");
-    assert!(
-        out.status.success(),
-        "urvc stats failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout)
-        .lines()
-        .map(|l| serde_json::from_str(l).expect("stats line"))
-        .collect()
 }
 
 /// Polls `/v1/stats?task=` until its diagnostics belong to the task's current version (the
@@ -111,7 +90,7 @@ fn stats_carry_the_verdict_and_diagnostics_of_urvc_stats() {
             d["reason"].as_str().is_some_and(|r| r.len() > 10),
             "task {task}: a reason in words: {d}"
         );
-        let cli = cli_stats(tmp.path(), order);
+        let cli = batch_stats(tmp.path(), order, &[]);
         assert_eq!(cli.len(), 1);
         assert_eq!(
             d, &cli[0]["diagnostics"],
@@ -161,7 +140,7 @@ fn diagnostics_follow_the_corpus_after_a_deletion() {
     let after = settled_stats(&server, "good");
     assert!(after["corpus_version"].as_u64() > before["corpus_version"].as_u64());
     let rest: Vec<&EpisodeRecord> = good.iter().filter(|r| &r.episode_id != deleted).collect();
-    let cli = cli_stats(tmp.path(), &rest);
+    let cli = batch_stats(tmp.path(), &rest, &[]);
     assert_eq!(after["diagnostics"], cli[0]["diagnostics"]);
     assert_ne!(
         after["diagnostics"], before["diagnostics"],
@@ -201,7 +180,7 @@ fn a_large_task_is_judged_on_an_even_sample_and_says_so() {
     );
     // 12 episodes, 5 evenly spaced: positions 0, 2, 5, 8, 11.
     let sample: Vec<&EpisodeRecord> = [0, 2, 5, 8, 11].iter().map(|&i| &good[i]).collect();
-    let cli = cli_stats(tmp.path(), &sample);
+    let cli = batch_stats(tmp.path(), &sample, &[]);
     assert_eq!(served["diagnostics"], cli[0]["diagnostics"]);
     // Below the cap: every episode, and no sample reported.
     let server2_dir = tempdir();

@@ -340,6 +340,27 @@ pub fn assert_server_matches_batch(
     assert_stats_match_batch(server, tmp, &records, engine_args);
 }
 
+/// `urvc stats` on `records` (in this order) with `engine_args`: each task's stats object.
+pub fn batch_stats(tmp: &Path, records: &[&EpisodeRecord], engine_args: &[&str]) -> Vec<Value> {
+    let input = tmp.join("stats-in.jsonl");
+    std::fs::write(&input, ndjson(records)).expect("write stats input");
+    let out = Command::new(BIN)
+        .args(["stats", "--input"])
+        .arg(&input)
+        .args(engine_args)
+        .output()
+        .expect("run urvc stats");
+    assert!(
+        out.status.success(),
+        "urvc stats failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("stats line"))
+        .collect()
+}
+
 /// The §3 metrics (and ground-truth measures) each task's `/v1/stats` serves equal what
 /// `urvc stats` prints for the same episodes in ingest order: the service keeps per-episode
 /// sums and updates only those whose labels changed, batch sums them all.
@@ -352,23 +373,7 @@ pub fn assert_stats_match_batch(
     if records.is_empty() {
         return;
     }
-    let input = tmp.join("stats-in.jsonl");
-    std::fs::File::create(&input)
-        .and_then(|mut f| f.write_all(&ndjson(records)))
-        .expect("write stats input");
-    let out = Command::new(BIN)
-        .args(["stats", "--input"])
-        .arg(&input)
-        .args(engine_args)
-        .output()
-        .expect("run urvc stats");
-    assert!(
-        out.status.success(),
-        "urvc stats failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    for line in String::from_utf8_lossy(&out.stdout).lines() {
-        let batch: Value = serde_json::from_str(line).expect("stats line");
+    for batch in batch_stats(tmp, records, engine_args) {
         let task = batch["task"].as_str().expect("task");
         let (s, served) = server.get(&format!("/v1/stats?task={task}"));
         assert_eq!(s, 200, "{served}");
