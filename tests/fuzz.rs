@@ -186,6 +186,26 @@ fn episode_seeds() -> Vec<Vec<u8>> {
     seeds
 }
 
+/// An MCAP recording in memory, read as the upload route reads it, without progress or
+/// thumbnail hooks.
+fn read_mcap(
+    bytes: &[u8],
+    name: &str,
+    opts: &McapOptions,
+) -> Result<EpisodeRecord, urvc::ingest::IngestError> {
+    episode_from_mcap_bytes(
+        bytes,
+        name,
+        opts,
+        None,
+        urvc::ingest::mcap::McapHooks {
+            progress: &mut |_, _| {},
+            frame_image: None,
+            name: None,
+        },
+    )
+}
+
 #[test]
 fn seeds_are_valid() {
     for s in episode_seeds() {
@@ -194,31 +214,11 @@ fn seeds_are_valid() {
     }
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/urvc.toml");
     assert!(Config::load(Some(&path), |_| None, &Overrides::default()).is_ok());
-    let rec = episode_from_mcap_bytes(
-        &mcap_seed(false),
-        "seed",
-        &McapOptions::default(),
-        None,
-        urvc::ingest::mcap::McapHooks {
-            progress: &mut |_, _| {},
-            frame_image: None,
-            name: None,
-        },
-    )
-    .expect("the MCAP seed reads");
+    let rec =
+        read_mcap(&mcap_seed(false), "seed", &McapOptions::default()).expect("the MCAP seed reads");
     assert_eq!(rec.episode_id, "fuzz-ep");
-    let rec = episode_from_mcap_bytes(
-        &mcap_seed(true),
-        "seed",
-        &McapOptions::default(),
-        None,
-        urvc::ingest::mcap::McapHooks {
-            progress: &mut |_, _| {},
-            frame_image: None,
-            name: None,
-        },
-    )
-    .expect("the CDR MCAP seed reads");
+    let rec = read_mcap(&mcap_seed(true), "seed", &McapOptions::default())
+        .expect("the CDR MCAP seed reads");
     assert!(rec.embeddings.is_some_and(|e| e.len() == 8));
 }
 
@@ -605,17 +605,7 @@ fn mcap_with_a_chunk_length_past_its_end_is_a_corrupt_file() {
         }],
     );
     assert_ne!(b, seed);
-    let r = episode_from_mcap_bytes(
-        &b,
-        "m",
-        &McapOptions::default(),
-        None,
-        urvc::ingest::mcap::McapHooks {
-            progress: &mut |_, _| {},
-            frame_image: None,
-            name: None,
-        },
-    );
+    let r = read_mcap(&b, "m", &McapOptions::default());
     assert!(
         matches!(r, Err(urvc::ingest::IngestError::Corrupt { .. })),
         "{r:?}"
@@ -643,17 +633,7 @@ fn mutated_mcap_recordings_never_panic() {
                     assert_valid_episode(&e);
                 }
             };
-            check(episode_from_mcap_bytes(
-                &b,
-                "m",
-                &opts,
-                None,
-                urvc::ingest::mcap::McapHooks {
-                    progress: &mut |_, _| {},
-                    frame_image: None,
-                    name: None,
-                },
-            ));
+            check(read_mcap(&b, "m", &opts));
             // Every 8th case through a real file, as `urvc embed` and the upload route read it.
             n.set(n.get() + 1);
             if n.get().is_multiple_of(8) {
@@ -674,17 +654,7 @@ fn mcap_with_a_record_length_past_isize_max_is_a_corrupt_file() {
     let path = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/data/fuzz/mcap_record_length_overflow.mcap");
     let bytes = std::fs::read(&path).expect("the fuzz crash file");
-    let r = episode_from_mcap_bytes(
-        &bytes,
-        "crash",
-        &McapOptions::default(),
-        None,
-        urvc::ingest::mcap::McapHooks {
-            progress: &mut |_, _| {},
-            frame_image: None,
-            name: None,
-        },
-    );
+    let r = read_mcap(&bytes, "crash", &McapOptions::default());
     assert!(
         matches!(r, Err(urvc::ingest::IngestError::Corrupt { .. })),
         "{r:?}"
@@ -695,24 +665,14 @@ fn mcap_with_a_record_length_past_isize_max_is_a_corrupt_file() {
 /// a zstd chunk just below `isize::MAX` makes the mcap crate's chunk reader (mcap 0.26
 /// `RawMessageStream`, which sets no record-length limit) ask the allocator for ~4 EB, and a
 /// failed allocation aborts the process: `catch_unwind` cannot turn it into an error, so one
-/// 48 KB upload would stop the server. Ignored until the reader bounds record lengths (the
-/// crate's sans-io `LinearReaderOptions::with_record_length_limit`); run it with `--ignored`.
+/// 48 KB upload would stop the server. The reader now bounds record lengths (mcap's sans-io
+/// reader with a record length limit, `src/ingest/mcap.rs`).
 #[test]
 fn mcap_with_a_record_length_beyond_memory_is_a_corrupt_file() {
     let path =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/fuzz/mcap_record_length_abort.mcap");
     let bytes = std::fs::read(&path).expect("the fuzz crash file");
-    let r = episode_from_mcap_bytes(
-        &bytes,
-        "crash",
-        &McapOptions::default(),
-        None,
-        urvc::ingest::mcap::McapHooks {
-            progress: &mut |_, _| {},
-            frame_image: None,
-            name: None,
-        },
-    );
+    let r = read_mcap(&bytes, "crash", &McapOptions::default());
     assert!(
         matches!(r, Err(urvc::ingest::IngestError::Corrupt { .. })),
         "{r:?}"
