@@ -294,3 +294,37 @@ pub fn bench_agreement(cfg: &AgreementConfig, progress: &mut dyn FnMut(&str)) ->
         rows,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_variant_sets_keys_over_the_defaults() {
+        let (name, p, f16) =
+            parse_variant("wide: episodes_per_query=48, match_radius=0.2, f16=true").expect("ok");
+        assert_eq!(name, "wide");
+        assert_eq!(p.episodes_per_query, 48);
+        assert_eq!(p.match_radius, 0.2);
+        assert_eq!(p.links, IndexParams::default().links);
+        assert!(f16);
+        let (_, p, f16) = parse_variant("default:").expect("ok");
+        assert_eq!(p, IndexParams::default());
+        assert!(!f16);
+    }
+
+    #[test]
+    fn a_bad_variant_is_refused_by_name() {
+        for (text, culprit) in [
+            ("no colon", "NAME:key=value"),
+            ("x:links", "\"links\""),
+            ("x:linkz=3", "linkz"),
+            ("x:links=many", "links"),
+            ("x:match_radius=0", "index.match_radius"),
+            ("x:f16=1", "f16"),
+        ] {
+            let e = parse_variant(text).expect_err(text);
+            assert!(e.contains(culprit), "{text}: {e}");
+        }
+    }
+}
