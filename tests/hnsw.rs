@@ -438,6 +438,15 @@ fn the_hnsw_state_survives_restarts_and_damaged_files_are_rebuilt() {
     );
     assert!(log.contains("added_since=2"), "{log}");
     assert!(log.contains("deleted_since=1"), "{log}");
+    // The graphs hold frame keys, not vectors: the deleted episode's vectors left with it,
+    // so the bands holding its points are rebuilt without them instead of loaded.
+    assert!(
+        log.contains("tombstones of episodes whose vectors are gone"),
+        "{log}"
+    );
+    let st = index_stats(&server);
+    assert!(st["bands_rebuilt"].as_u64().unwrap_or(0) >= 1, "{st}");
+    assert_eq!(st["dead"], 0, "{st}");
     let mut listed = server.list();
     listed.sort();
     let mut want: Vec<String> = all[1..33].iter().map(|r| r.episode_id.clone()).collect();

@@ -36,7 +36,7 @@ use std::sync::Arc;
 use bincode::Options;
 use serde::{Deserialize, Serialize};
 
-use super::{episode_of, view_of, EngineMode, Kept, Member, TaskState, Writer};
+use super::{episode_of, EngineMode, Kept, Member, TaskState, Writer};
 use crate::correct::matches::Slot;
 use crate::index::persist::{file_sum, io_err, write_atomically, FileSum, IndexFile, PersistError};
 use crate::index::{IndexParams, TaskIndex};
@@ -419,7 +419,7 @@ pub(super) fn restore(w: &mut Writer, ck: Checkpoint, episodes: Vec<StoredEpisod
         ts.kept = file.kept;
         if let Some(ixf) = file.index {
             let members = &ts.members;
-            let (index, report) = TaskIndex::load(ixf, &ck.dir, &|s| view_of(members, s));
+            let (index, report) = TaskIndex::load(ixf, &ck.dir, &|s| episode_of(members, s));
             out.bands_loaded += report.loaded;
             out.bands_rebuilt += report.rebuilt;
             ts.index = Some(index);
@@ -430,8 +430,7 @@ pub(super) fn restore(w: &mut Writer, ck: Checkpoint, episodes: Vec<StoredEpisod
         }
         // A checkpoint can hold bands whose rebuild was in flight when it was written.
         if let Some(index) = ts.index.as_mut() {
-            let members = &ts.members;
-            index.rebuild_due(&|s| episode_of(members, s));
+            index.rebuild_due();
         }
         if ts.order.is_empty() {
             w.task_dim.remove(&task);

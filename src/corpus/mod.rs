@@ -31,7 +31,7 @@ use crate::correct::advantage::{advantage, positive_labels};
 use crate::correct::exact::{match_pair_rows, EpisodeView, MatchParams, PairMatches, PairScratch};
 use crate::correct::matches::Slot;
 use crate::correct::metrics::{self, TaskStats};
-use crate::index::{Candidate, IndexParams, TaskIndex};
+use crate::index::{Candidate, IndexParams, TaskIndex, ToIndex};
 use crate::model::{check_task_dim, Episode, InputError, InputErrorKind, Labels, Params};
 use crate::store::{content_hash, Opened, Store, StoreError, StoredEpisode};
 
@@ -838,14 +838,7 @@ impl TaskState {
         }
         if let Some(index) = self.index.as_mut() {
             // Tombstoned now; bands with enough dead points are rebuilt from the live ones.
-            let members = &self.members;
-            index.remove_episode(slot, &|s| {
-                if s == slot {
-                    None
-                } else {
-                    episode_of(members, s)
-                }
-            });
+            index.remove_episode(slot);
         }
         let m = self.members.get_mut(slot as usize)?.take()?;
         self.order.remove(&m.seq);
@@ -864,8 +857,7 @@ impl TaskState {
     /// Swaps in the band graphs rebuilt in the background since the last write.
     fn poll_rebuilds(&mut self) {
         if let Some(index) = self.index.as_mut() {
-            let members = &self.members;
-            index.poll_rebuilds(&|s| view_of(members, s));
+            index.poll_rebuilds();
         }
     }
 }
@@ -1296,8 +1288,13 @@ impl Writer {
             .insert(episode.id.clone(), (episode.task.clone(), slot));
         ts.members.push(Some(member));
         if let Some(index) = ts.index.as_mut() {
-            if let Some(v) = view_of(&ts.members, slot) {
-                index.insert_episode(slot, v);
+            if let Some(m) = ts.members.get(slot as usize).and_then(Option::as_ref) {
+                let v = EpisodeView {
+                    embeddings: &m.episode.embeddings,
+                    g: &m.g,
+                    dim: m.episode.dim,
+                };
+                index.insert_episode(slot, v, Some(&m.episode));
             }
         } else if let EngineMode::Hnsw {
             switch_frames,
@@ -1306,10 +1303,13 @@ impl Writer {
         {
             if ts.frames >= switch_frames {
                 let t = Instant::now();
-                let live: Vec<(Slot, EpisodeView<'_>)> = ts
+                let live: Vec<ToIndex<'_>> = ts
                     .order
                     .values()
-                    .filter_map(|&s| ts.view(s).map(|v| (s, v)))
+                    .filter_map(|&s| {
+                        let m = ts.members.get(s as usize)?.as_ref()?;
+                        Some((s, ts.view(s)?, Some(&m.episode)))
+                    })
                     .collect();
                 let mut ip = index;
                 ip.episodes_per_query = ip

@@ -32,12 +32,12 @@
 
 pub mod persist;
 pub mod projection;
+pub mod rows;
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::sync::mpsc;
 use std::sync::Arc;
 
-use hnsw_rs::anndists::dist::DistL2;
 use hnsw_rs::hnsw::Hnsw;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -46,6 +46,7 @@ use crate::correct::exact::{in_band, EpisodeView};
 use crate::correct::matches::Slot;
 use crate::model::Episode;
 pub use projection::Projection;
+use rows::{key, with_query, OwnedRows, Rows, SharedL2, VectorTable, QUERY};
 
 /// How the graphs are built and searched. Defaults measured with `urvc bench agreement`
 /// (bench/RESULTS.md).
@@ -182,22 +183,25 @@ pub struct IndexedFrame {
     pub g: f64,
 }
 
-/// One band's graph. Data ids are positions in `frames`.
+/// One band's graph. Data ids are positions in `frames`; a point's data is its frame's
+/// [`rows::key`], its vector is in the task's [`VectorTable`].
 pub(crate) struct BandGraph {
-    pub(crate) graph: Hnsw<'static, f32, DistL2>,
+    pub(crate) graph: Hnsw<'static, u64, SharedL2>,
     pub(crate) frames: Vec<IndexedFrame>,
     pub(crate) dead: usize,
 }
 
 impl BandGraph {
-    fn new(params: &IndexParams, expected: usize) -> Self {
+    fn new(params: &IndexParams, expected: usize, table: &VectorTable) -> Self {
         BandGraph {
             graph: Hnsw::new(
                 params.links,
                 expected.max(1024),
                 16,
                 params.ef_construction,
-                DistL2 {},
+                SharedL2 {
+                    table: table.clone(),
+                },
             ),
             frames: Vec::new(),
             dead: 0,
@@ -212,6 +216,8 @@ pub struct TaskIndex {
     /// Representatives below this similarity are never kept (the pair engine's floor).
     keep: f64,
     proj: Projection,
+    /// The rows every band's points are measured on, per slot.
+    table: VectorTable,
     pub(crate) bands: Vec<BandGraph>,
     /// Indexed by slot: whether the episode's points are live.
     live: Vec<bool>,
@@ -232,11 +238,13 @@ struct Rebuild {
     /// Frames inserted into the old graph since the rebuild started, in order: they are
     /// inserted into the new one before it is swapped in.
     inserted: Vec<IndexedFrame>,
+    /// The episodes whose frames the rebuild inserts (their rows must stay in the table).
+    holds: HashSet<Slot>,
 }
 
-/// The live frames of a band to rebuild, grouped by episode (in graph order), with the
-/// episodes' vectors: what the background thread needs, owned.
-type RebuildInput = Vec<(Arc<Episode>, Vec<IndexedFrame>)>;
+/// An episode to index: its slot, its frames, and the writer's own copy of it when there is
+/// one (the graphs then measure on it instead of a copy).
+pub type ToIndex<'a> = (Slot, EpisodeView<'a>, Option<&'a Arc<Episode>>);
 
 /// What `/v1/stats` reports of a task's graphs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -286,14 +294,16 @@ where
 impl TaskIndex {
     /// An empty index over `proj`.
     pub fn new(params: IndexParams, tau: f64, keep: f64, proj: Projection) -> Self {
+        let table = VectorTable::default();
         let bands = (0..params.bands())
-            .map(|_| BandGraph::new(&params, 0))
+            .map(|_| BandGraph::new(&params, 0, &table))
             .collect();
         TaskIndex {
             params,
             tau,
             keep,
             proj,
+            table,
             bands,
             live: Vec::new(),
             live_count: 0,
@@ -319,19 +329,33 @@ impl TaskIndex {
 
     /// Fits the projection on an even sample of `episodes`' frames and indexes them all, in
     /// the order given (ingest order).
-    pub fn build(
-        params: IndexParams,
-        tau: f64,
-        keep: f64,
-        episodes: &[(Slot, EpisodeView<'_>)],
-    ) -> Self {
-        let views: Vec<EpisodeView<'_>> = episodes.iter().map(|(_, v)| *v).collect();
+    pub fn build(params: IndexParams, tau: f64, keep: f64, episodes: &[ToIndex<'_>]) -> Self {
+        let views: Vec<EpisodeView<'_>> = episodes.iter().map(|(_, v, _)| *v).collect();
         let proj = fit_projection(&views, &params);
         let mut index = TaskIndex::new(params, tau, keep, proj);
-        for (slot, v) in episodes {
-            index.insert_episode(*slot, *v);
+        for (slot, v, shared) in episodes {
+            index.insert_episode(*slot, *v, *shared);
         }
         index
+    }
+
+    /// The rows the graphs measure frames `ks` of an episode on: the writer's episode itself
+    /// when there is no projection and it is given, else a copy of those frames (projected).
+    fn rows_of(
+        &self,
+        embeddings: &[f32],
+        dim: usize,
+        shared: Option<&Arc<Episode>>,
+        ks: Vec<u32>,
+    ) -> Arc<dyn Rows> {
+        let picked = OwnedRows::pick(embeddings, dim, ks);
+        if self.proj.is_identity() {
+            return match shared {
+                Some(e) => Arc::clone(e) as Arc<dyn Rows>,
+                None => Arc::new(picked),
+            };
+        }
+        Arc::new(picked.projected(&self.proj))
     }
 
     /// Live episodes indexed.
@@ -346,7 +370,12 @@ impl TaskIndex {
 
     /// Adds every frame of episode `slot` to the graph of its band. Bands are filled in
     /// parallel, each in frame order, so a graph does not depend on the thread count.
-    pub fn insert_episode(&mut self, slot: Slot, view: EpisodeView<'_>) {
+    pub fn insert_episode(
+        &mut self,
+        slot: Slot,
+        view: EpisodeView<'_>,
+        shared: Option<&Arc<Episode>>,
+    ) {
         let s = slot as usize;
         if self.live.len() <= s {
             self.live.resize(s + 1, false);
@@ -355,16 +384,17 @@ impl TaskIndex {
             self.live[s] = true;
             self.live_count += 1;
         }
-        let mut y = Vec::new();
-        self.proj.project(view.embeddings, &mut y);
-        let p = self.proj.out_dim;
         let mut per_band: Vec<Vec<u32>> = vec![Vec::new(); self.bands.len()];
+        let mut held = Vec::new();
         let n = view.g.len();
         for (k, &g) in view.g.iter().enumerate() {
             if k % self.params.insert_stride.max(1) == 0 || k + 1 == n {
                 per_band[self.band_of(g)].push(k as u32);
+                held.push(k as u32);
             }
         }
+        let rows = self.rows_of(view.embeddings, view.dim, shared, held);
+        self.table.set(slot, Some(rows));
         for (pending, ks) in self.pending.iter_mut().zip(&per_band) {
             if let Some(r) = pending.as_mut() {
                 r.inserted.extend(ks.iter().map(|&k| IndexedFrame {
@@ -385,16 +415,15 @@ impl TaskIndex {
                         k,
                         g: view.g[k as usize],
                     });
-                    let row = &y[k as usize * p..(k as usize + 1) * p];
-                    band.graph.insert_slice((row, id));
+                    band.graph.insert_slice((&[key(slot, k)], id));
                 }
             });
     }
 
     /// Marks episode `slot` deleted, and starts a background rebuild of each band whose
-    /// dead share passed the threshold (one at a time per band), from the live episodes'
-    /// vectors `source` gives.
-    pub fn remove_episode(&mut self, slot: Slot, source: &dyn Fn(Slot) -> Option<Arc<Episode>>) {
+    /// dead share passed the threshold (one at a time per band). Its rows stay in the table
+    /// while a graph holds its points (tombstones are still walked through).
+    pub fn remove_episode(&mut self, slot: Slot) {
         let s = slot as usize;
         if s >= self.live.len() || !self.live[s] {
             return;
@@ -404,12 +433,16 @@ impl TaskIndex {
         for band in self.bands.iter_mut() {
             band.dead += band.frames.iter().filter(|f| f.slot == slot).count();
         }
-        self.rebuild_due(source);
+        self.rebuild_due();
+    }
+
+    fn is_live(&self, slot: Slot) -> bool {
+        self.live.get(slot as usize).copied().unwrap_or(false)
     }
 
     /// Starts a background rebuild of every band whose dead share passed the threshold and
     /// that has none in flight.
-    pub fn rebuild_due(&mut self, source: &dyn Fn(Slot) -> Option<Arc<Episode>>) {
+    pub fn rebuild_due(&mut self) {
         let share = self.params.rebuild_dead_share;
         let due: Vec<usize> = (0..self.bands.len())
             .filter(|&b| {
@@ -420,31 +453,25 @@ impl TaskIndex {
             })
             .collect();
         for b in due {
-            self.start_rebuild(b, source);
+            self.start_rebuild(b);
         }
     }
 
     /// Starts rebuilding band `b` from its live frames on a background thread.
-    fn start_rebuild(&mut self, b: usize, source: &dyn Fn(Slot) -> Option<Arc<Episode>>) {
-        let mut input: RebuildInput = Vec::new();
-        for f in &self.bands[b].frames {
-            if !self.live.get(f.slot as usize).copied().unwrap_or(false) {
-                continue;
-            }
-            match input.last_mut() {
-                Some((_, list)) if list.last().is_some_and(|l| l.slot == f.slot) => list.push(*f),
-                _ => {
-                    let Some(e) = source(f.slot) else { continue };
-                    input.push((e, vec![*f]));
-                }
-            }
-        }
+    fn start_rebuild(&mut self, b: usize) {
+        let input: Vec<IndexedFrame> = self.bands[b]
+            .frames
+            .iter()
+            .filter(|f| self.is_live(f.slot))
+            .copied()
+            .collect();
+        let holds: HashSet<Slot> = input.iter().map(|f| f.slot).collect();
         let (tx, rx) = mpsc::channel();
-        let (params, proj, dead) = (self.params, self.proj.clone(), self.bands[b].dead);
+        let (params, table, dead) = (self.params, self.table.clone(), self.bands[b].dead);
         let spawned = std::thread::Builder::new()
             .name(format!("urvc-band-{b}"))
             .spawn(move || {
-                let fresh = build_band(&params, &proj, &input);
+                let fresh = build_band(&params, &table, input);
                 tracing::info!(
                     band = b,
                     dead,
@@ -459,6 +486,7 @@ impl TaskIndex {
                 self.pending[b] = Some(Rebuild {
                     done: std::sync::Mutex::new(rx),
                     inserted: Vec::new(),
+                    holds,
                 })
             }
             // No thread to be had: the tombstones keep being filtered; retried at the next
@@ -468,21 +496,17 @@ impl TaskIndex {
     }
 
     /// Swaps in the rebuilt graphs that are ready, after inserting the frames that arrived
-    /// meanwhile (`source` gives their vectors). Returns how many were swapped.
-    pub fn poll_rebuilds<'a>(&mut self, source: &dyn Fn(Slot) -> Option<EpisodeView<'a>>) -> usize {
-        self.collect_rebuilds(source, false)
+    /// meanwhile. Returns how many were swapped.
+    pub fn poll_rebuilds(&mut self) -> usize {
+        self.collect_rebuilds(false)
     }
 
     /// Waits for every rebuild in flight and swaps it in.
-    pub fn finish_rebuilds<'a>(&mut self, source: &dyn Fn(Slot) -> Option<EpisodeView<'a>>) {
-        self.collect_rebuilds(source, true);
+    pub fn finish_rebuilds(&mut self) {
+        self.collect_rebuilds(true);
     }
 
-    fn collect_rebuilds<'a>(
-        &mut self,
-        source: &dyn Fn(Slot) -> Option<EpisodeView<'a>>,
-        wait: bool,
-    ) -> usize {
+    fn collect_rebuilds(&mut self, wait: bool) -> usize {
         let mut swapped = 0;
         for b in 0..self.pending.len() {
             let Some(r) = self.pending[b].as_ref() else {
@@ -514,59 +538,56 @@ impl TaskIndex {
             let Some(r) = self.pending[b].take() else {
                 continue;
             };
-            let p = self.proj.out_dim;
-            let mut y = Vec::new();
             for f in r.inserted {
-                let Some(view) = source(f.slot) else { continue };
-                let k = f.k as usize;
-                self.proj
-                    .project(&view.embeddings[k * view.dim..(k + 1) * view.dim], &mut y);
                 let id = fresh.frames.len();
                 fresh.frames.push(f);
-                fresh.graph.insert_slice((&y[..p], id));
+                fresh.graph.insert_slice((&[key(f.slot, f.k)], id));
             }
             // Episodes deleted while it was being built are tombstones in it too.
             fresh.dead = fresh
                 .frames
                 .iter()
-                .filter(|f| !self.live.get(f.slot as usize).copied().unwrap_or(false))
+                .filter(|f| !self.is_live(f.slot))
                 .count();
             self.bands[b] = fresh;
             self.rebuilds += 1;
             swapped += 1;
         }
+        if swapped > 0 {
+            self.release_rows();
+        }
         swapped
     }
 
+    /// Drops the rows of deleted episodes that no graph, and no rebuild in flight, holds.
+    fn release_rows(&mut self) {
+        let mut held: HashSet<Slot> = self
+            .bands
+            .iter()
+            .flat_map(|b| b.frames.iter().map(|f| f.slot))
+            .collect();
+        held.extend(self.pending.iter().flatten().flat_map(|r| r.holds.iter()));
+        for s in self.table.slots() {
+            if !self.is_live(s) && !held.contains(&s) {
+                self.table.set(s, None);
+            }
+        }
+    }
+
     /// Rebuilds one band's graph from its live frames, here and now (at load, for a graph
-    /// file that could not be read).
-    fn rebuild_band<'a>(&mut self, b: usize, source: &dyn Fn(Slot) -> Option<EpisodeView<'a>>) {
-        let old = std::mem::replace(&mut self.bands[b], BandGraph::new(&self.params, 0));
+    /// file that could not be read or whose tombstones' vectors are gone).
+    fn rebuild_band(&mut self, b: usize) {
+        let old = std::mem::replace(
+            &mut self.bands[b],
+            BandGraph::new(&self.params, 0, &self.table),
+        );
         let dead = old.dead;
-        let mut by_slot: Vec<(Slot, Vec<IndexedFrame>)> = Vec::new();
-        for f in old.frames {
-            if !self.live.get(f.slot as usize).copied().unwrap_or(false) {
-                continue;
-            }
-            match by_slot.last_mut() {
-                Some((s, list)) if *s == f.slot => list.push(f),
-                _ => by_slot.push((f.slot, vec![f])),
-            }
-        }
-        let mut fresh = BandGraph::new(&self.params, by_slot.iter().map(|(_, l)| l.len()).sum());
-        let p = self.proj.out_dim;
-        let mut y = Vec::new();
-        for (slot, frames) in by_slot {
-            let Some(view) = source(slot) else { continue };
-            self.proj.project(view.embeddings, &mut y);
-            for f in frames {
-                let id = fresh.frames.len();
-                fresh.frames.push(f);
-                fresh
-                    .graph
-                    .insert_slice((&y[f.k as usize * p..(f.k as usize + 1) * p], id));
-            }
-        }
+        let live: Vec<IndexedFrame> = old
+            .frames
+            .into_iter()
+            .filter(|f| self.is_live(f.slot))
+            .collect();
+        let fresh = build_band(&self.params, &self.table, live);
         tracing::info!(
             band = b,
             dead,
@@ -576,7 +597,6 @@ impl TaskIndex {
         self.bands[b] = fresh;
         self.rebuilds += 1;
     }
-
     /// The live indexed episodes nominated as holding representatives of `view`'s frames,
     /// in slot order. With no more live episodes than a query nominates, every one is.
     pub fn candidates(&self, view: EpisodeView<'_>) -> Vec<Candidate> {
@@ -590,7 +610,12 @@ impl TaskIndex {
                 .collect();
         }
         let mut y = Vec::new();
-        self.proj.project(view.embeddings, &mut y);
+        let y: &[f32] = if self.proj.is_identity() {
+            view.embeddings
+        } else {
+            self.proj.project(view.embeddings, &mut y);
+            &y
+        };
         let mut queries: Vec<usize> = (0..n).step_by(self.params.query_stride).collect();
         if n > 0 && queries.last() != Some(&(n - 1)) {
             queries.push(n - 1);
@@ -637,6 +662,11 @@ impl TaskIndex {
     /// a band stops being asked once it is exhausted or its farthest neighbour can no longer
     /// reach the keep threshold.
     fn nominate(&self, q: &[f32], g: f64) -> Vec<Slot> {
+        with_query(q, || self.nominate_query(g))
+    }
+
+    /// [`Self::nominate`] for the query this thread lent the distance.
+    fn nominate_query(&self, g: f64) -> Vec<Slot> {
         let c = self.params.episodes_per_query;
         let first = self.band_of((g - self.tau).max(0.0));
         let last = self.band_of((g + self.tau).min(1.0));
@@ -652,7 +682,7 @@ impl TaskIndex {
             open.retain(|band| {
                 let size = band.frames.len();
                 let k = want.min(size);
-                let hits = band.graph.search(q, k, self.params.ef_search.max(k));
+                let hits = band.graph.search(&[QUERY], k, self.params.ef_search.max(k));
                 for h in &hits {
                     let Some(f) = band.frames.get(h.d_id) else {
                         continue;
@@ -678,23 +708,13 @@ impl TaskIndex {
     }
 }
 
-/// A band's graph over `input`'s frames, in order.
-fn build_band(params: &IndexParams, proj: &Projection, input: &RebuildInput) -> BandGraph {
-    let mut fresh = BandGraph::new(params, input.iter().map(|(_, l)| l.len()).sum());
-    let p = proj.out_dim;
-    let mut y = Vec::new();
-    for (e, frames) in input {
-        for f in frames {
-            let k = f.k as usize;
-            let Some(row) = e.embeddings.get(k * e.dim..(k + 1) * e.dim) else {
-                continue;
-            };
-            proj.project(row, &mut y);
-            let id = fresh.frames.len();
-            fresh.frames.push(*f);
-            fresh.graph.insert_slice((&y[..p], id));
-        }
+/// A band's graph over `frames`, in order (their rows are in `table`).
+fn build_band(params: &IndexParams, table: &VectorTable, frames: Vec<IndexedFrame>) -> BandGraph {
+    let mut fresh = BandGraph::new(params, frames.len(), table);
+    for (id, f) in frames.iter().enumerate() {
+        fresh.graph.insert_slice((&[key(f.slot, f.k)], id));
     }
+    fresh.frames = frames;
     fresh
 }
 
@@ -740,16 +760,16 @@ pub fn candidate_pairs(
                         .into_iter()
                         .map(|c| (c.slot as usize, b, c.rows)),
                 );
-                ix.insert_episode(b as Slot, *v);
+                ix.insert_episode(b as Slot, *v, None);
             }
             None => {
                 out.extend((0..b).map(|a| (a, b, 0..v.len())));
                 frames += v.len();
                 if frames >= switch_frames {
-                    let so_far: Vec<(Slot, EpisodeView<'_>)> = views[..=b]
+                    let so_far: Vec<ToIndex<'_>> = views[..=b]
                         .iter()
                         .enumerate()
-                        .map(|(s, v)| (s as Slot, *v))
+                        .map(|(s, v)| (s as Slot, *v, None))
                         .collect();
                     index = Some(TaskIndex::build(*params, tau, keep, &so_far));
                 }
@@ -799,34 +819,34 @@ mod tests {
             insert_stride: 1,
             ..IndexParams::default()
         };
-        let initial: Vec<(Slot, EpisodeView<'_>)> =
-            (0..10).map(|s| (s, view(s).expect("view"))).collect();
+        let initial: Vec<ToIndex<'_>> = (0..10)
+            .map(|s| (s, view(s).expect("view"), Some(&eps[s as usize])))
+            .collect();
         let mut index = TaskIndex::build(params, 0.3, 0.0, &initial);
         let before = index.stats();
         let frames =
             |slots: &[Slot]| -> usize { slots.iter().map(|&s| eps[s as usize].len()).sum() };
         assert_eq!(before.points, frames(&[0, 1, 2, 3, 4, 5, 6, 7, 8, 9]));
-        let arc = |s: Slot| eps.get(s as usize).cloned();
-        index.remove_episode(1, &arc);
+        index.remove_episode(1);
         assert!(
             index.pending.iter().all(Option::is_none),
             "10% dead: below the share"
         );
-        index.remove_episode(4, &arc);
+        index.remove_episode(4);
         assert!(
             index.pending.iter().any(Option::is_some),
             "20% dead: rebuilds started"
         );
         // Arrives, and is deleted, while the rebuilds run.
-        index.insert_episode(10, view(10).expect("view"));
-        index.remove_episode(7, &arc);
+        index.insert_episode(10, view(10).expect("view"), Some(&eps[10]));
+        index.remove_episode(7);
         for s in 0..12 {
             if let Some(v) = view(s) {
                 let c = index.candidates(v);
                 assert!(!c.iter().any(|x| [1, 4, 7].contains(&x.slot)), "{c:?}");
             }
         }
-        index.finish_rebuilds(&view);
+        index.finish_rebuilds();
         assert!(index.pending.iter().all(Option::is_none));
         let after = index.stats();
         // Episode 7 died after the rebuilds took their input: a tombstone in the new graphs.
@@ -849,5 +869,16 @@ mod tests {
         for b in &index.bands {
             assert_eq!(b.graph.get_nb_point(), b.frames.len());
         }
+        // The graphs measure on the episodes themselves (no copy), and the rows of 1 and 4,
+        // which no graph holds any more, are let go; 7's stay for its tombstones.
+        assert_eq!(Arc::strong_count(&eps[0]), 2, "the test's and the table's");
+        assert_eq!(Arc::strong_count(&eps[1]), 1);
+        assert_eq!(Arc::strong_count(&eps[4]), 1);
+        assert_eq!(Arc::strong_count(&eps[7]), 2);
+        assert_eq!(
+            index.table.slots(),
+            vec![0, 2, 3, 5, 6, 7, 8, 9, 10],
+            "rows held"
+        );
     }
 }

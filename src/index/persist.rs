@@ -12,15 +12,17 @@ use std::hash::Hasher;
 use std::io::{Read, Write};
 use std::path::Path;
 
-use hnsw_rs::anndists::dist::DistL2;
+use std::sync::Arc;
+
 use hnsw_rs::api::AnnT;
 use hnsw_rs::hnsw::Hnsw;
 use hnsw_rs::hnswio::HnswIo;
 use serde::{Deserialize, Serialize};
 
+use super::rows::{SharedL2, VectorTable};
 use super::{BandGraph, IndexParams, IndexedFrame, Projection, TaskIndex};
-use crate::correct::exact::EpisodeView;
 use crate::correct::matches::Slot;
+use crate::model::Episode;
 
 /// Why a checkpoint could not be written.
 #[derive(Debug, thiserror::Error)]
@@ -151,12 +153,14 @@ impl TaskIndex {
         })
     }
 
-    /// The index `file` describes, its graphs loaded from `dir`. A band whose graph cannot
-    /// be loaded as checkpointed is rebuilt from `source` (the live episodes' vectors).
-    pub fn load<'a>(
+    /// The index `file` describes, its graphs loaded from `dir`, measuring on the stored
+    /// episodes `source` gives. A band whose graph cannot be loaded as checkpointed, or that
+    /// holds tombstones of episodes the store no longer has (their vectors are gone), is
+    /// rebuilt from its live frames.
+    pub fn load(
         file: IndexFile,
         dir: &Path,
-        source: &dyn Fn(Slot) -> Option<EpisodeView<'a>>,
+        source: &dyn Fn(Slot) -> Option<Arc<Episode>>,
     ) -> (TaskIndex, LoadReport) {
         let IndexFile {
             params,
@@ -169,17 +173,50 @@ impl TaskIndex {
         let mut index = TaskIndex::new(params, tau, keep, proj);
         index.live_count = live.iter().filter(|&&l| l).count();
         index.live = live;
+        let mut slots: Vec<Slot> = files
+            .iter()
+            .flat_map(|b| b.frames.iter().map(|f| f.slot))
+            .collect();
+        slots.sort_unstable();
+        slots.dedup();
+        // Episodes deleted from the store after the checkpoint was written are dead here.
+        let mut died = std::collections::HashSet::new();
+        for s in slots {
+            match source(s) {
+                Some(e) => {
+                    let all = (0..e.len() as u32).collect();
+                    let rows = index.rows_of(&e.embeddings, e.dim, Some(&e), all);
+                    index.table.set(s, Some(rows));
+                }
+                None if index.is_live(s) => {
+                    index.live[s as usize] = false;
+                    index.live_count -= 1;
+                    died.insert(s);
+                }
+                None => {}
+            }
+        }
         let mut report = LoadReport::default();
         for (b, bf) in files.into_iter().enumerate().take(index.bands.len()) {
             let BandFile {
                 frames,
-                dead,
+                mut dead,
                 graph,
             } = bf;
             if frames.is_empty() {
                 continue;
             }
-            match graph.map(|(base, sums)| load_graph(dir, &base, &sums, frames.len())) {
+            dead += frames.iter().filter(|f| died.contains(&f.slot)).count();
+            let gone = frames.iter().any(|f| !index.table.has(f.slot));
+            let loaded = match graph {
+                _ if gone => Some(Err(
+                    "it holds tombstones of episodes whose vectors are gone".to_string(),
+                )),
+                g => {
+                    g.map(|(base, sums)| load_graph(dir, &base, &sums, frames.len(), &index.table))
+                }
+            };
+            match loaded {
                 Some(Ok(graph)) => {
                     index.bands[b] = BandGraph {
                         graph,
@@ -199,11 +236,11 @@ impl TaskIndex {
                         frames = frames.len(),
                         "band graph not loadable ({why}): rebuilt from the store"
                     );
-                    let mut band = BandGraph::new(&params, 0);
+                    let mut band = BandGraph::new(&params, 0, &index.table);
                     band.frames = frames;
                     band.dead = dead;
                     index.bands[b] = band;
-                    index.rebuild_band(b, source);
+                    index.rebuild_band(b);
                     report.rebuilt += 1;
                 }
             }
@@ -218,7 +255,8 @@ fn load_graph(
     base: &str,
     sums: &[FileSum; 2],
     points: usize,
-) -> Result<Hnsw<'static, f32, DistL2>, String> {
+    table: &VectorTable,
+) -> Result<Hnsw<'static, u64, SharedL2>, String> {
     for s in sums {
         let path = dir.join(&s.name);
         match file_sum(&path) {
@@ -238,7 +276,9 @@ fn load_graph(
     let loaded = std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || {
         // Moved, not reborrowed: the graph borrows `io` for 'static.
         let io = io;
-        io.load_hnsw::<f32, DistL2>()
+        io.load_hnsw_with_dist::<u64, SharedL2>(SharedL2 {
+            table: table.clone(),
+        })
     }));
     let graph = match loaded {
         Ok(Ok(g)) => g,
