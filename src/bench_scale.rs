@@ -29,6 +29,8 @@ pub struct ScaleConfig {
     pub checkpoints: Vec<usize>,
     /// Updates per curve point (the last ones before each checkpoint).
     pub window: usize,
+    /// Published versions the corpus keeps (`server.keep_versions`).
+    pub keep_versions: usize,
     pub data_dir: std::path::PathBuf,
 }
 
@@ -102,7 +104,7 @@ pub fn bench_scale(
     let opts = CorpusOptions {
         params: cfg.params,
         threads: cfg.threads,
-        keep_versions: 2,
+        keep_versions: cfg.keep_versions,
         engine: cfg.engine,
         checkpoint_every: 0,
     };

@@ -202,6 +202,9 @@ enum BenchCommand {
         /// Normalised time around a nominating query frame a pair is matched on (1 = all).
         #[arg(long, default_value_t = urvc::index::IndexParams::default().match_radius)]
         match_radius: f64,
+        /// Published versions kept in memory (as `server.keep_versions`; part of the peak).
+        #[arg(long, default_value_t = urvc::config::ServerConfig::default().keep_versions)]
+        keep_versions: usize,
         /// A fresh data directory [default: a temporary one, removed after].
         #[arg(long)]
         data_dir: Option<PathBuf>,
@@ -937,6 +940,7 @@ fn run(cli: Cli) -> Result<()> {
                     episodes_per_query,
                     query_stride,
                     match_radius,
+                    keep_versions,
                     data_dir,
                 },
         } => {
@@ -969,6 +973,7 @@ fn run(cli: Cli) -> Result<()> {
                 threads,
                 checkpoints: vec![100, 300, 1000, 2000, 3000, 5000, 10_000, 30_000],
                 window: 50,
+                keep_versions: keep_versions.max(1),
                 data_dir: dir.clone(),
             };
             let bar = ProgressBar::new(episodes as u64).with_style(
