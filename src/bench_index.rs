@@ -213,7 +213,7 @@ pub fn agreement(reference: &TaskResult, candidate: &TaskResult) -> (f64, f64, f
     let mut err: Vec<f64> = Vec::new();
     let (mut differs, mut frames) = (0u64, 0u64);
     for (rl, cl) in reference.labels.iter().zip(&candidate.labels) {
-        for (a, b) in rl.corrected.iter().zip(&cl.corrected) {
+        for (a, b) in rl.corrected.iter().zip(cl.corrected.iter()) {
             err.push((a - b).abs());
         }
         for (a, b) in rl.positive.iter().zip(&cl.positive) {

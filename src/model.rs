@@ -8,6 +8,7 @@
 use std::collections::HashMap;
 use std::fmt;
 use std::io::BufRead;
+use std::sync::Arc;
 
 use base64::Engine as _;
 use serde::de::{self, DeserializeSeed, SeqAccess, Visitor};
@@ -220,17 +221,22 @@ impl Params {
 }
 
 /// The corrected labels of one episode (SPEC §4 "Labels").
+///
+/// The per-frame series are shared slices: the service keeps `server.keep_versions`
+/// versions, and between two of them most episodes' series do not change (only `positive`
+/// follows the task-wide threshold), so a version shares them with the previous one and
+/// with the writer instead of copying every episode's labels.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Labels {
     pub episode_id: String,
     pub task: String,
     pub corpus_version: u64,
-    pub frame_index: Vec<u64>,
-    pub g: Vec<f64>,
-    pub corrected: Vec<f64>,
-    pub advantage: Vec<f64>,
+    pub frame_index: Arc<[u64]>,
+    pub g: Arc<[f64]>,
+    pub corrected: Arc<[f64]>,
+    pub advantage: Arc<[f64]>,
     pub positive: Vec<bool>,
-    pub num_matches: Vec<u32>,
+    pub num_matches: Arc<[u32]>,
 }
 
 /// What was wrong with an input, as a stable machine-readable code.

@@ -101,7 +101,10 @@ fn correct_writes_one_label_line_per_episode_equal_to_the_library() {
     let frames: usize = labels.iter().map(|l| l.g.len()).sum();
     assert_eq!(positives, (frames as f64 * 0.2).ceil() as usize);
     // Some frames found matches: the corpus is informative at rho = 0.8.
-    assert!(labels.iter().flat_map(|l| &l.num_matches).any(|&m| m > 0));
+    assert!(labels
+        .iter()
+        .flat_map(|l| l.num_matches.iter())
+        .any(|&m| m > 0));
 }
 
 #[test]

@@ -238,7 +238,7 @@ fn episode_summaries_equal_the_labels_and_polls_get_304_until_a_change() {
         let n = l.g.len() as f64;
         let mac =
             l.g.iter()
-                .zip(&l.corrected)
+                .zip(l.corrected.iter())
                 .map(|(g, c)| (c - g).abs())
                 .sum::<f64>()
                 / n;
@@ -421,7 +421,7 @@ fn dashboard_in_headless_chromium_shows_the_stats_and_a_frames_matches() {
     let mac = |id: &str| {
         let l = &served[id];
         l.g.iter()
-            .zip(&l.corrected)
+            .zip(l.corrected.iter())
             .map(|(g, c)| (c - g).abs())
             .sum::<f64>()
             / l.g.len() as f64

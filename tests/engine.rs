@@ -36,9 +36,9 @@ fn lone_episode_keeps_time_labels() {
     let e = episode("solo", &[unit(0.0), unit(0.1), unit(0.2)], &[0, 5, 9], 10);
     let res = run(&[e], &Params::default());
     let l = labels_of(&res, "solo");
-    assert_eq!(l.corrected, vec![0.1, 0.6, 1.0]);
+    assert_eq!(l.corrected[..], [0.1, 0.6, 1.0]);
     assert_eq!(l.g, l.corrected);
-    assert_eq!(l.num_matches, vec![0, 0, 0]);
+    assert_eq!(l.num_matches[..], [0, 0, 0]);
 }
 
 #[test]
@@ -54,11 +54,11 @@ fn identical_content_at_other_pace_swaps_time_labels() {
     let b = episode("b", &views, &[0, 2, 4, 7], 8);
     let res = run(&[a, b], &Params::default());
     assert_eq!(
-        labels_of(&res, "a").corrected,
-        vec![0.125, 0.375, 0.625, 1.0]
+        labels_of(&res, "a").corrected[..],
+        [0.125, 0.375, 0.625, 1.0]
     );
-    assert_eq!(labels_of(&res, "b").corrected, vec![0.25, 0.5, 0.75, 1.0]);
-    assert_eq!(labels_of(&res, "a").num_matches, vec![1, 1, 1, 1]);
+    assert_eq!(labels_of(&res, "b").corrected[..], [0.25, 0.5, 0.75, 1.0]);
+    assert_eq!(labels_of(&res, "a").num_matches[..], [1, 1, 1, 1]);
 }
 
 #[test]
@@ -71,15 +71,15 @@ fn match_below_rho_is_ignored() {
         ..Params::default()
     };
     let res = run(&[a.clone(), b.clone()], &strict);
-    assert_eq!(labels_of(&res, "a").corrected, vec![0.5]);
-    assert_eq!(labels_of(&res, "a").num_matches, vec![0]);
+    assert_eq!(labels_of(&res, "a").corrected[..], [0.5]);
+    assert_eq!(labels_of(&res, "a").num_matches[..], [0]);
     let loose = Params {
         rho: 0.75,
         ..strict
     };
     let res = run(&[a, b], &loose);
-    assert_eq!(labels_of(&res, "a").corrected, vec![1.0]);
-    assert_eq!(labels_of(&res, "b").corrected, vec![0.5]);
+    assert_eq!(labels_of(&res, "a").corrected[..], [1.0]);
+    assert_eq!(labels_of(&res, "b").corrected[..], [0.5]);
 }
 
 #[test]
@@ -92,14 +92,14 @@ fn match_outside_band_is_ignored_and_band_is_inclusive() {
         ..Params::default()
     };
     let res = run(&[a.clone(), b.clone()], &narrow);
-    assert_eq!(labels_of(&res, "a").corrected, vec![0.25]);
+    assert_eq!(labels_of(&res, "a").corrected[..], [0.25]);
     let edge = Params {
         tau: 0.5,
         ..Params::default()
     };
     let res = run(&[a, b], &edge);
-    assert_eq!(labels_of(&res, "a").corrected, vec![0.75]);
-    assert_eq!(labels_of(&res, "b").corrected, vec![0.25]);
+    assert_eq!(labels_of(&res, "a").corrected[..], [0.75]);
+    assert_eq!(labels_of(&res, "b").corrected[..], [0.25]);
 }
 
 #[test]
@@ -115,7 +115,7 @@ fn ties_prefer_nearer_time_then_smaller_frame() {
         4,
     );
     let res = run(&[a.clone(), b], &Params::default());
-    assert_eq!(labels_of(&res, "a").corrected, vec![0.25]);
+    assert_eq!(labels_of(&res, "a").corrected[..], [0.25]);
     // Equal similarity at g = .25 and .625: the nearer, g = .625, wins.
     let c = episode(
         "c",
@@ -124,7 +124,7 @@ fn ties_prefer_nearer_time_then_smaller_frame() {
         8,
     );
     let res = run(&[a, c], &Params::default());
-    assert_eq!(labels_of(&res, "a").corrected, vec![0.625]);
+    assert_eq!(labels_of(&res, "a").corrected[..], [0.625]);
 }
 
 #[test]
@@ -147,7 +147,7 @@ fn top_m_keeps_the_most_similar_and_breaks_ties_by_ingest_order() {
         &[(0.5 + 0.25) / 2.0],
         1e-12
     ));
-    assert_eq!(labels_of(&res, "a").num_matches, vec![2]);
+    assert_eq!(labels_of(&res, "a").num_matches[..], [2]);
     let p3 = Params {
         top_m: Some(3),
         ..p
@@ -179,9 +179,9 @@ fn cap_ties_go_to_the_earlier_ingested_episode() {
         ..Params::default()
     };
     let res = run(&[a.clone(), b.clone(), c.clone()], &p);
-    assert_eq!(labels_of(&res, "a").corrected, vec![0.25]);
+    assert_eq!(labels_of(&res, "a").corrected[..], [0.25]);
     let res = run(&[a, c, b], &p);
-    assert_eq!(labels_of(&res, "a").corrected, vec![0.75]);
+    assert_eq!(labels_of(&res, "a").corrected[..], [0.75]);
 }
 
 #[test]
@@ -261,7 +261,7 @@ fn exact_engine_equals_plain_loop() {
                         l.corrected,
                         c
                     );
-                    assert_eq!(&l.num_matches, nm, "seed {seed} {p:?}");
+                    assert_eq!(&l.num_matches[..], &nm[..], "seed {seed} {p:?}");
                 }
             }
         }
@@ -275,7 +275,7 @@ fn correction_stays_within_the_band() {
         for p in params_grid() {
             let res = run(&corpus, &p);
             for l in res.tasks.iter().flat_map(|t| &t.labels) {
-                for (c, g) in l.corrected.iter().zip(&l.g) {
+                for (c, g) in l.corrected.iter().zip(l.g.iter()) {
                     assert!(
                         (c - g).abs() <= p.tau + 1e-12,
                         "|ĝ−g| = {} > τ",
@@ -443,7 +443,7 @@ fn match_state_grows_and_shrinks_to_the_batch_answer() {
         for (s, l) in slots.iter().zip(&inc) {
             let b = labels_of(&batch, &corpus[*s as usize].id);
             assert!(close(&l.corrected, &b.corrected, 1e-12), "seed {seed}");
-            assert_eq!(l.num_matches, b.num_matches);
+            assert_eq!(l.num_matches[..], b.num_matches[..]);
             assert_eq!(l.positive, b.positive);
         }
     }

@@ -72,7 +72,7 @@ fn hnsw_labels_agree_with_exact_within_the_stated_bound() {
     assert!(recall >= 0.95, "recall of representatives {recall}");
     assert!(mae <= 0.005, "mean absolute label error {mae}");
     for l in &hnsw.labels {
-        for (g, c) in l.g.iter().zip(&l.corrected) {
+        for (g, c) in l.g.iter().zip(l.corrected.iter()) {
             assert!((c - g).abs() <= params.tau + 1e-12);
         }
         assert!(l.num_matches.iter().all(|&n| n <= 6));

@@ -605,10 +605,10 @@ fn embedded_recordings_feed_urvc_correct() {
     assert_eq!(rows.len(), 3);
     for l in &rows {
         // g = (idx + 1) / T over the whole recording, though only 5 of 10 frames are kept.
-        assert_eq!(l.frame_index, vec![0, 2, 4, 6, 8]);
-        assert_eq!(l.g, vec![0.1, 0.3, 0.5, 0.7, 0.9]);
+        assert_eq!(l.frame_index[..], [0, 2, 4, 6, 8]);
+        assert_eq!(l.g[..], [0.1, 0.3, 0.5, 0.7, 0.9]);
         // Identical episodes: every frame matches its own time in the others.
-        for (c, g) in l.corrected.iter().zip(&l.g) {
+        for (c, g) in l.corrected.iter().zip(l.g.iter()) {
             assert!((c - g).abs() < 1e-9);
         }
     }

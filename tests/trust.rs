@@ -143,7 +143,7 @@ fn delta_keeps_only_matches_near_the_best() {
     let res = run(&fan(), &with(0.02), false);
     assert!((labels_of(&res, "a").corrected[0] - (0.5 + 0.25) / 2.0).abs() < 1e-12);
     let res = run(&fan(), &with(0.001), false);
-    assert_eq!(labels_of(&res, "a").corrected, vec![0.5]);
+    assert_eq!(labels_of(&res, "a").corrected[..], [0.5]);
     let res = run(&fan(), &with(0.05), false);
     assert!((labels_of(&res, "a").corrected[0] - (0.5 + 0.25 + 0.75) / 3.0).abs() < 1e-12);
 }
@@ -218,7 +218,7 @@ fn centring_removes_the_shared_component_before_similarity() {
         ..Params::default()
     };
     let plain = run(&[a.clone(), b.clone()], &wide, false);
-    assert_eq!(labels_of(&plain, "a").corrected, vec![1.0]);
+    assert_eq!(labels_of(&plain, "a").corrected[..], [1.0]);
     for (center, whiten) in [(true, false), (false, true)] {
         let p = Params {
             tau: 0.6,
@@ -231,10 +231,10 @@ fn centring_removes_the_shared_component_before_similarity() {
         };
         let res = run(&[a.clone(), b.clone()], &p, false);
         assert_eq!(
-            labels_of(&res, "a").corrected,
-            vec![0.5],
+            labels_of(&res, "a").corrected[..],
+            [0.5],
             "center {center} whiten {whiten}"
         );
-        assert_eq!(labels_of(&res, "b").corrected, vec![1.0]);
+        assert_eq!(labels_of(&res, "b").corrected[..], [1.0]);
     }
 }

@@ -525,7 +525,7 @@ async fn get_episode_summaries(
                 let n = l.g.len().max(1) as f64;
                 let mac =
                     l.g.iter()
-                        .zip(&l.corrected)
+                        .zip(l.corrected.iter())
                         .map(|(g, c)| (c - g).abs())
                         .sum::<f64>()
                         / n;

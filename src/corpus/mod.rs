@@ -703,13 +703,18 @@ impl CorpusHandle {
 }
 
 /// A stored episode inside the writer, with its derived labels.
+///
+/// The series the published labels carry are shared with them (and so with every kept
+/// version that has not seen them change): relabelling a frame copies its episode's series
+/// only if a published version still holds them.
 struct Member {
     episode: Arc<Episode>,
-    g: Vec<f64>,
+    frame_index: Arc<[u64]>,
+    g: Arc<[f64]>,
     seq: u64,
-    corrected: Vec<f64>,
-    num_matches: Vec<u32>,
-    advantage: Vec<f64>,
+    corrected: Arc<[f64]>,
+    num_matches: Arc<[u32]>,
+    advantage: Arc<[f64]>,
     best_kept: Vec<f64>,
     /// What it adds to its task's stats, as of its current labels.
     sums: metrics::EpisodeSums,
@@ -739,11 +744,12 @@ impl Member {
         let info = Arc::new(info_of(&stored));
         let StoredEpisode { seq, episode, .. } = stored;
         let n = episode.len();
-        let g = episode.time_labels();
+        let g: Arc<[f64]> = episode.time_labels().into();
         Member {
-            corrected: g.clone(),
-            num_matches: vec![0; n],
-            advantage: vec![0.0; n],
+            frame_index: episode.frame_index.as_slice().into(),
+            corrected: Arc::clone(&g),
+            num_matches: vec![0; n].into(),
+            advantage: vec![0.0; n].into(),
             best_kept: vec![f64::NEG_INFINITY; n],
             sums: metrics::EpisodeSums::default(),
             episode,
@@ -1484,7 +1490,7 @@ fn relabel(
         let compute = |(slot, frames): &(Slot, Vec<u32>)| -> Vec<FrameUpdate> {
             let own = members[*slot as usize]
                 .as_ref()
-                .map_or(&[][..], |m| m.g.as_slice());
+                .map_or(&[][..], |m| &m.g[..]);
             frames
                 .iter()
                 .map(|&k| {
@@ -1546,9 +1552,12 @@ fn relabel(
         };
         for ((slot, _), up) in dirty.iter().zip(updates) {
             if let Some(m) = ts.members[*slot as usize].as_mut() {
+                // Copies of the series only where a published version still shares them.
+                let corrected = Arc::make_mut(&mut m.corrected);
+                let num_matches = Arc::make_mut(&mut m.num_matches);
                 for u in up {
-                    m.corrected[u.k as usize] = u.corrected;
-                    m.num_matches[u.k as usize] = u.num_matches;
+                    corrected[u.k as usize] = u.corrected;
+                    num_matches[u.k as usize] = u.num_matches;
                     m.best_kept[u.k as usize] = u.best_kept;
                 }
                 ts.dirty_episodes.insert(*slot);
@@ -1557,7 +1566,7 @@ fn relabel(
     }
     for slot in std::mem::take(&mut ts.dirty_episodes) {
         if let Some(m) = ts.members[slot as usize].as_mut() {
-            m.advantage = advantage(&m.corrected, params.horizon);
+            m.advantage = advantage(&m.corrected, params.horizon).into();
             m.sums = metrics::episode_sums(&m.metrics_view(), params);
         }
     }
@@ -1567,7 +1576,7 @@ fn relabel(
         .values()
         .filter_map(|&s| ts.members[s as usize].as_ref())
         .collect();
-    let advs: Vec<&[f64]> = members.iter().map(|m| m.advantage.as_slice()).collect();
+    let advs: Vec<&[f64]> = members.iter().map(|m| &m.advantage[..]).collect();
     let positive = positive_labels(&advs, params.positive_frac);
     let t_positive = t0.elapsed();
     let labels: Vec<Labels> = members
@@ -1577,12 +1586,12 @@ fn relabel(
             episode_id: m.episode.id.clone(),
             task: task.to_string(),
             corpus_version: version,
-            frame_index: m.episode.frame_index.clone(),
-            g: m.g.clone(),
-            corrected: m.corrected.clone(),
-            advantage: m.advantage.clone(),
+            frame_index: Arc::clone(&m.frame_index),
+            g: Arc::clone(&m.g),
+            corrected: Arc::clone(&m.corrected),
+            advantage: Arc::clone(&m.advantage),
             positive: p,
-            num_matches: m.num_matches.clone(),
+            num_matches: Arc::clone(&m.num_matches),
         })
         .collect();
     let t_labels = t0.elapsed();

@@ -322,12 +322,12 @@ pub fn correct_task(
             episode_id: e.id.clone(),
             task: task.to_string(),
             corpus_version: opts.corpus_version,
-            frame_index: e.frame_index.clone(),
-            g: r.g,
-            corrected: r.corrected,
-            advantage: r.advantage,
+            frame_index: e.frame_index.as_slice().into(),
+            g: r.g.into(),
+            corrected: r.corrected.into(),
+            advantage: r.advantage.into(),
             positive: r.positive,
-            num_matches: r.num_matches,
+            num_matches: r.num_matches.into(),
         })
         .collect();
     let best_kept: Vec<Vec<f64>> = (0..episodes.len())
