@@ -592,7 +592,7 @@ impl TaskIndex {
             band = b,
             dead,
             live = fresh.frames.len(),
-            "band graph rebuilt without deleted episodes"
+            "band graph rebuilt from its live frames"
         );
         self.bands[b] = fresh;
         self.rebuilds += 1;
