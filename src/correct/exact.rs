@@ -578,7 +578,7 @@ mod tests {
                 exact_scores,
             };
             let mut reps = Vec::new();
-            for kernel in [Kernel::detect(), Kernel::Gemm] {
+            for kernel in Kernel::available() {
                 let mut scratch = PairScratch::with_kernel(kernel);
                 let pair = match_pair(a, b, &mp, &mut scratch);
                 check_direction(&a, &b, &pair.a_in_b, &pair.a_best_band, &mp, "a in b");

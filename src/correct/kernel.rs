@@ -2,7 +2,7 @@
 //! similarities and the position of the best, in both directions.
 //!
 //! The pair's similarity matrix `S = F_a F_bᵀ` is needed only on a thin diagonal band. On CPUs
-//! with AVX-512 a hand-written kernel walks it in strips of [`NR`] frames of `b` (kept in L1)
+//! with AVX-512 (or, with 8-wide FMAs, AVX2 and FMA) a hand-written kernel walks it in strips of [`NR`] frames of `b` (kept in L1)
 //! and, down each strip, tiles of [`MR`] frames of `a` restricted to the rows the strip's band
 //! reaches: such small tiles hug the band (about 1.05 products per in-band pair, against 1.20
 //! for GEMM row tiles), and because a tile's 24 dot products are finished in registers, the
@@ -31,6 +31,8 @@ const ROW_TILE: usize = 48;
 pub enum Kernel {
     /// The fused AVX-512 kernel (only where the CPU has AVX-512F).
     Avx512,
+    /// The same fused kernel with 8-wide FMAs (CPUs with AVX2 and FMA but no AVX-512).
+    Avx2,
     /// faer GEMM tiles, then a reduction pass.
     Gemm,
 }
@@ -40,14 +42,25 @@ impl Kernel {
     pub fn detect() -> Kernel {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::is_x86_feature_detected!("avx512f")
-                && std::is_x86_feature_detected!("avx2")
-                && std::is_x86_feature_detected!("fma")
-            {
+            let avx2 =
+                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+            if avx2 && std::is_x86_feature_detected!("avx512f") {
                 return Kernel::Avx512;
+            }
+            if avx2 {
+                return Kernel::Avx2;
             }
         }
         Kernel::Gemm
+    }
+
+    /// Every kernel this CPU runs, fastest first (the tests hold them to the same answers).
+    pub fn available() -> Vec<Kernel> {
+        match Kernel::detect() {
+            Kernel::Avx512 => vec![Kernel::Avx512, Kernel::Avx2, Kernel::Gemm],
+            Kernel::Avx2 => vec![Kernel::Avx2, Kernel::Gemm],
+            Kernel::Gemm => vec![Kernel::Gemm],
+        }
     }
 }
 
@@ -142,25 +155,38 @@ pub fn band_products(
     match kernel {
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx512 if Kernel::detect() == Kernel::Avx512 => {
-            out.lane_m1.clear();
-            out.lane_m1.resize(na * NR, f32::NEG_INFINITY);
-            out.lane_m2.clear();
-            out.lane_m2.resize(na * NR, f32::NEG_INFINITY);
-            out.lane_arg.clear();
-            out.lane_arg.resize(na * NR, 0);
-            out.col_lo.clear();
-            out.col_hi.clear();
-            out.col_lo.extend(band.col_lo.iter().map(|&x| x as i32));
-            out.col_hi.extend(band.col_hi.iter().map(|&x| x as i32));
-            out.col_lo.resize(out.nbp, 0);
-            out.col_hi.resize(out.nbp, 0);
+            prepare_lanes(out, band, na);
             // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked just above), and the buffer
             // lengths the kernel's pointer arithmetic relies on were asserted or sized above.
             unsafe { avx512::run(a, b, dim, na, nb, full, out) };
             fold_lanes(out, na);
         }
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx2 if Kernel::detect() != Kernel::Gemm => {
+            prepare_lanes(out, band, na);
+            // SAFETY: the CPU has AVX2 and FMA (`detect` found at least them), and the buffer
+            // lengths the kernel's pointer arithmetic relies on were asserted or sized above.
+            unsafe { avx2::run(a, b, dim, na, nb, full, out) };
+            fold_lanes(out, na);
+        }
         _ => gemm_then_reduce(a, b, dim, band, full, out),
     }
+}
+
+/// Sizes the fused kernels' per-lane row state and pads the column bands to `nbp`.
+fn prepare_lanes(out: &mut Products, band: Band<'_>, na: usize) {
+    out.lane_m1.clear();
+    out.lane_m1.resize(na * NR, f32::NEG_INFINITY);
+    out.lane_m2.clear();
+    out.lane_m2.resize(na * NR, f32::NEG_INFINITY);
+    out.lane_arg.clear();
+    out.lane_arg.resize(na * NR, 0);
+    out.col_lo.clear();
+    out.col_hi.clear();
+    out.col_lo.extend(band.col_lo.iter().map(|&x| x as i32));
+    out.col_hi.extend(band.col_hi.iter().map(|&x| x as i32));
+    out.col_lo.resize(out.nbp, 0);
+    out.col_hi.resize(out.nbp, 0);
 }
 
 /// Folds the kernel's per-lane row state (lane `l` saw the columns `≡ l mod NR`) into each
@@ -281,32 +307,16 @@ fn best_two(values: impl Iterator<Item = (usize, f32)>) -> (f32, f32, u32) {
     (m1, m2, arg)
 }
 
-// AVX-512 intrinsics are stable since Rust 1.89: the crate's `rust-version`.
+/// The fused kernels' walk over the band: strips of [`NR`] frames of `b` (copied to aligned
+/// lines), tiles of up to [`MR`] frames of `a` down each strip, each tile's sums folded into the
+/// per-lane row state and the strip's column state. Expanded inside each kernel's own
+/// `#[target_feature]` function, with that kernel's tile (`$tile`), so each compiles for its
+/// instruction set and the walk is written once.
 #[cfg(target_arch = "x86_64")]
-mod avx512 {
-    //! The fused kernel. Every function here is `unsafe` only because it needs AVX-512F,
-    //! AVX2 and FMA and reads through raw pointers; callers check both (see each SAFETY note).
-
-    use super::{Line, Products, MR, NR};
-    use std::arch::x86_64::*;
-
-    /// Walks the band in strips of `NR` frames of `b` and tiles of up to `MR` frames of `a`.
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512F, AVX2 and FMA; `a.len() == na·dim`, `b.len() == nb·dim`,
-    /// `out.sims.len() ≥ na·out.nbp`, `out.nbp` is `nb` rounded up to `NR`, the lane buffers
-    /// hold `na·NR` entries and `out.col_lo/col_hi` hold `nbp` entries whose values are
-    /// row bounds within `[0, na]`.
-    #[target_feature(enable = "avx512f,avx2,fma")]
-    pub(super) unsafe fn run(
-        a: &[f32],
-        b: &[f32],
-        dim: usize,
-        na: usize,
-        nb: usize,
-        full: bool,
-        out: &mut Products,
-    ) {
+macro_rules! walk_band {
+    ($a:ident, $b:ident, $dim:ident, $na:ident, $nb:ident, $full:ident, $out:ident, $tile:ident) => {{
+        use super::lanes::Running;
+        let (a, b, dim, na, nb, full, out) = ($a, $b, $dim, $na, $nb, $full, $out);
         let nbp = out.nbp;
         let lines = dim.div_ceil(16);
         let stride_b = lines * 16;
@@ -358,7 +368,7 @@ mod avx512 {
                         fetch += 16;
                     }
                 }
-                tile_dispatch(h, w, pa, pb, stride_b, dim, &mut sums);
+                $tile(h, w, pa, pb, stride_b, dim, &mut sums);
                 for (r, &s) in sums.iter().enumerate().take(h) {
                     let row = i + r;
                     let iv = _mm256_set1_epi32(row as i32);
@@ -395,13 +405,19 @@ mod avx512 {
             out.cols.arg[j0..j0 + w].copy_from_slice(&arg[..w]);
             j0 += w;
         }
-    }
+    }};
+}
+
+/// The per-lane running state both fused kernels fold their tiles into (AVX2 instructions).
+#[cfg(target_arch = "x86_64")]
+mod lanes {
+    use std::arch::x86_64::*;
 
     /// A running best two and first position of the best, per lane.
-    struct Running {
-        m1: __m256,
-        m2: __m256,
-        arg: __m256i,
+    pub(super) struct Running {
+        pub(super) m1: __m256,
+        pub(super) m2: __m256,
+        pub(super) arg: __m256i,
     }
 
     impl Running {
@@ -409,9 +425,9 @@ mod avx512 {
         ///
         /// # Safety
         /// The CPU must have AVX2.
-        #[target_feature(enable = "avx512f,avx2,fma")]
+        #[target_feature(enable = "avx2,fma")]
         #[inline]
-        unsafe fn push(&mut self, v: __m256, at: __m256i) {
+        pub(super) unsafe fn push(&mut self, v: __m256, at: __m256i) {
             let gt = _mm256_cmp_ps::<_CMP_GT_OQ>(v, self.m1);
             self.m2 = _mm256_max_ps(self.m2, _mm256_min_ps(self.m1, v));
             self.arg = _mm256_castps_si256(_mm256_blendv_ps(
@@ -421,6 +437,36 @@ mod avx512 {
             ));
             self.m1 = _mm256_max_ps(self.m1, v);
         }
+    }
+}
+
+// AVX-512 intrinsics are stable since Rust 1.89: the crate's `rust-version`.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    //! The fused kernel. Every function here is `unsafe` only because it needs AVX-512F,
+    //! AVX2 and FMA and reads through raw pointers; callers check both (see each SAFETY note).
+
+    use super::{Line, Products, MR, NR};
+    use std::arch::x86_64::*;
+
+    /// Walks the band in strips of `NR` frames of `b` and tiles of up to `MR` frames of `a`.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F, AVX2 and FMA; `a.len() == na·dim`, `b.len() == nb·dim`,
+    /// `out.sims.len() ≥ na·out.nbp`, `out.nbp` is `nb` rounded up to `NR`, the lane buffers
+    /// hold `na·NR` entries and `out.col_lo/col_hi` hold `nbp` entries whose values are
+    /// row bounds within `[0, na]`.
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub(super) unsafe fn run(
+        a: &[f32],
+        b: &[f32],
+        dim: usize,
+        na: usize,
+        nb: usize,
+        full: bool,
+        out: &mut Products,
+    ) {
+        walk_band!(a, b, dim, na, nb, full, out, tile_dispatch);
     }
 
     /// Picks the tile shape's monomorphised kernel.
@@ -693,6 +739,248 @@ mod avx512 {
         _mm512_add_ps(
             _mm512_shuffle_f32x4::<0x88>(p, q),
             _mm512_shuffle_f32x4::<0xDD>(p, q),
+        )
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    //! The fused kernel for CPUs with AVX2 and FMA but no AVX-512: the same walk, tiles and
+    //! fold as [`super::avx512`], with 8-wide FMAs. Sixteen vector registers cannot hold a
+    //! 3 × 8 tile's 24 accumulators, so a tile's columns are taken four at a time (12
+    //! accumulators); `a`'s three rows stay in L1 between the two halves. Every function here
+    //! is `unsafe` only because it needs AVX2 and FMA and reads through raw pointers.
+
+    use super::{Line, Products, MR, NR};
+    use std::arch::x86_64::*;
+
+    /// As [`super::avx512::run`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA; the buffers as [`super::avx512::run`] requires.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn run(
+        a: &[f32],
+        b: &[f32],
+        dim: usize,
+        na: usize,
+        nb: usize,
+        full: bool,
+        out: &mut Products,
+    ) {
+        walk_band!(a, b, dim, na, nb, full, out, tile_dispatch);
+    }
+
+    /// Picks the tile shape's monomorphised kernel.
+    ///
+    /// # Safety
+    /// As [`tile`], with `h ≤ MR`, `1 ≤ w ≤ NR`.
+    #[inline(always)]
+    unsafe fn tile_dispatch(
+        h: usize,
+        w: usize,
+        pa: *const f32,
+        pb: *const f32,
+        stride_b: usize,
+        dim: usize,
+        sums: &mut [__m256; MR],
+    ) {
+        let mut acc = [[_mm256_setzero_ps(); NR]; MR];
+        macro_rules! half {
+            ($c0:literal) => {
+                match (h, w.saturating_sub($c0).min(4)) {
+                    (_, 0) => {}
+                    (1, 1) => tile::<1, 1>(pa, pb, $c0, stride_b, dim, &mut acc),
+                    (1, 2) => tile::<1, 2>(pa, pb, $c0, stride_b, dim, &mut acc),
+                    (1, 3) => tile::<1, 3>(pa, pb, $c0, stride_b, dim, &mut acc),
+                    (1, _) => tile::<1, 4>(pa, pb, $c0, stride_b, dim, &mut acc),
+                    (2, 1) => tile::<2, 1>(pa, pb, $c0, stride_b, dim, &mut acc),
+                    (2, 2) => tile::<2, 2>(pa, pb, $c0, stride_b, dim, &mut acc),
+                    (2, 3) => tile::<2, 3>(pa, pb, $c0, stride_b, dim, &mut acc),
+                    (2, _) => tile::<2, 4>(pa, pb, $c0, stride_b, dim, &mut acc),
+                    (_, 1) => tile::<3, 1>(pa, pb, $c0, stride_b, dim, &mut acc),
+                    (_, 2) => tile::<3, 2>(pa, pb, $c0, stride_b, dim, &mut acc),
+                    (_, 3) => tile::<3, 3>(pa, pb, $c0, stride_b, dim, &mut acc),
+                    (_, _) => tile::<3, 4>(pa, pb, $c0, stride_b, dim, &mut acc),
+                }
+            };
+        }
+        debug_assert!((1..=MR).contains(&h) && (1..=NR).contains(&w));
+        half!(0);
+        half!(4);
+        for r in 0..h {
+            sums[r] = hsum(&acc[r]);
+        }
+    }
+
+    /// Columns `c0..c0 + C` of an `R`-row tile: dot products of rows `pa[r·dim..]` and
+    /// `pb[c·stride_b..]` along the embedding dimension in 8-wide lanes, into `acc[r][c]`
+    /// (one register of partial sums each).
+    ///
+    /// # Safety
+    /// AVX2 and FMA present; `R` rows of `dim` floats readable at `pa`, `c0 + C` at `pb`.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    #[allow(clippy::needless_range_loop)] // `acc[r][c]` reads as the tile it is
+    unsafe fn tile<const R: usize, const C: usize>(
+        pa: *const f32,
+        pb: *const f32,
+        c0: usize,
+        stride_b: usize,
+        dim: usize,
+        out: &mut [[__m256; NR]; MR],
+    ) {
+        let mut acc = [[_mm256_setzero_ps(); C]; R];
+        let whole = dim / 8;
+        let mut done = 0;
+        if R == 3 && C == 4 && whole > 0 {
+            let z = main_loop_3x4(pa, pb.add(c0 * stride_b), stride_b, dim, whole);
+            // `acc` is `[[__m256; 4]; 3]` in this branch (`R == 3`, `C == 4`).
+            for (r, row) in acc.iter_mut().enumerate() {
+                row.copy_from_slice(&z[r][..C]);
+            }
+            done = whole;
+        }
+        for kk in done..whole {
+            let off = kk * 8;
+            let mut av = [_mm256_setzero_ps(); R];
+            for (r, x) in av.iter_mut().enumerate() {
+                *x = _mm256_loadu_ps(pa.add(r * dim + off));
+            }
+            for c in 0..C {
+                let bv = _mm256_loadu_ps(pb.add((c0 + c) * stride_b + off));
+                for r in 0..R {
+                    acc[r][c] = _mm256_fmadd_ps(av[r], bv, acc[r][c]);
+                }
+            }
+        }
+        let rest = dim % 8;
+        if rest > 0 {
+            // Masked-off lanes are neither read nor added (they load as zero).
+            let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(rest as i32), lanes);
+            let off = whole * 8;
+            for c in 0..C {
+                let bv = _mm256_maskload_ps(pb.add((c0 + c) * stride_b + off), mask);
+                for r in 0..R {
+                    let x = _mm256_maskload_ps(pa.add(r * dim + off), mask);
+                    acc[r][c] = _mm256_fmadd_ps(x, bv, acc[r][c]);
+                }
+            }
+        }
+        for r in 0..R {
+            out[r][c0..c0 + C].copy_from_slice(&acc[r]);
+        }
+    }
+
+    /// The 3 × 4 half-tile's main loop over the whole 8-wide chunks, in assembly so that its 12
+    /// accumulators, `a`'s three rows and `b`'s current row fill the 16 registers without a
+    /// spill (compiled from intrinsics, accumulators and pointers went through the stack). It
+    /// performs exactly the fused multiply-adds of [`tile`]'s loop, in the same order
+    /// (`acc[r][c] = fma(a_r, b_c, acc[r][c])`, chunk by chunk), so its values are the same.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA; `chunks ≥ 1`; 3 rows of `dim ≥ 8·chunks` floats
+    /// readable at `pa`, 4 at `pb` (rows `stride_b` floats apart). Returns the accumulators
+    /// by row.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn main_loop_3x4(
+        pa: *const f32,
+        pb: *const f32,
+        stride_b: usize,
+        dim: usize,
+        chunks: usize,
+    ) -> [[__m256; 4]; 3] {
+        let mut z = [_mm256_setzero_ps(); 12];
+        std::arch::asm!(
+                "vxorps ymm0, ymm0, ymm0",
+                "vxorps ymm1, ymm1, ymm1",
+                "vxorps ymm2, ymm2, ymm2",
+                "vxorps ymm3, ymm3, ymm3",
+                "vxorps ymm4, ymm4, ymm4",
+                "vxorps ymm5, ymm5, ymm5",
+                "vxorps ymm6, ymm6, ymm6",
+                "vxorps ymm7, ymm7, ymm7",
+                "vxorps ymm8, ymm8, ymm8",
+                "vxorps ymm9, ymm9, ymm9",
+                "vxorps ymm10, ymm10, ymm10",
+                "vxorps ymm11, ymm11, ymm11",
+                "2:",
+                // `a`'s rows stream from L2 and are rarely line-aligned.
+                "prefetcht0 [{pa} + 256]",
+                "prefetcht0 [{pa} + {da} + 256]",
+                "prefetcht0 [{pa} + {da}*2 + 256]",
+                "vmovups ymm12, [{pa}]",
+                "vmovups ymm13, [{pa} + {da}]",
+                "vmovups ymm14, [{pa} + {da}*2]",
+                "vmovups ymm15, [{pb}]",
+                "vfmadd231ps ymm0, ymm12, ymm15",
+                "vfmadd231ps ymm1, ymm13, ymm15",
+                "vfmadd231ps ymm2, ymm14, ymm15",
+                "vmovups ymm15, [{pb} + {db}]",
+                "vfmadd231ps ymm3, ymm12, ymm15",
+                "vfmadd231ps ymm4, ymm13, ymm15",
+                "vfmadd231ps ymm5, ymm14, ymm15",
+                "vmovups ymm15, [{pb} + {db}*2]",
+                "vfmadd231ps ymm6, ymm12, ymm15",
+                "vfmadd231ps ymm7, ymm13, ymm15",
+                "vfmadd231ps ymm8, ymm14, ymm15",
+                "vmovups ymm15, [{pb} + {db3}]",
+                "vfmadd231ps ymm9, ymm12, ymm15",
+                "vfmadd231ps ymm10, ymm13, ymm15",
+                "vfmadd231ps ymm11, ymm14, ymm15",
+                "add {pa}, 32",
+                "add {pb}, 32",
+                "dec {n}",
+                "jnz 2b",
+                pa = inout(reg) pa => _,
+                pb = inout(reg) pb => _,
+                n = inout(reg) chunks => _,
+                da = in(reg) dim * 4,
+                db = in(reg) stride_b * 4,
+                db3 = in(reg) stride_b * 12,
+                out("ymm0") z[0],
+                out("ymm1") z[1],
+                out("ymm2") z[2],
+                out("ymm3") z[3],
+                out("ymm4") z[4],
+                out("ymm5") z[5],
+                out("ymm6") z[6],
+                out("ymm7") z[7],
+                out("ymm8") z[8],
+                out("ymm9") z[9],
+                out("ymm10") z[10],
+                out("ymm11") z[11],
+                out("ymm12") _,
+                out("ymm13") _,
+                out("ymm14") _,
+                out("ymm15") _,
+                options(nostack, readonly),
+        );
+        // Register `3c + r` accumulated row `r` against column `c`.
+        std::array::from_fn(|r| std::array::from_fn(|c| z[3 * c + r]))
+    }
+
+    /// The lane sums of eight registers, as one 8-lane vector (lane `c` the sum of `x[c]`).
+    /// Each sum is taken by the same tree whatever else shares the call: lanes `l` and
+    /// `l + 1`, then pairs two apart, then the two 128-bit halves.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn hsum(x: &[__m256; NR]) -> __m256 {
+        let p0 = _mm256_hadd_ps(x[0], x[1]);
+        let p1 = _mm256_hadd_ps(x[2], x[3]);
+        let p2 = _mm256_hadd_ps(x[4], x[5]);
+        let p3 = _mm256_hadd_ps(x[6], x[7]);
+        // Per 128-bit half h: lanes hold the half-sums of x[0], x[1], x[2], x[3] (q0), and of
+        // x[4] .. x[7] (q1).
+        let q0 = _mm256_hadd_ps(p0, p1);
+        let q1 = _mm256_hadd_ps(p2, p3);
+        _mm256_add_ps(
+            _mm256_permute2f128_ps::<0x20>(q0, q1),
+            _mm256_permute2f128_ps::<0x31>(q0, q1),
         )
     }
 }
