@@ -348,14 +348,12 @@ impl TaskIndex {
         shared: Option<&Arc<Episode>>,
         ks: Vec<u32>,
     ) -> Arc<dyn Rows> {
-        let picked = OwnedRows::pick(embeddings, dim, ks);
-        if self.proj.is_identity() {
-            return match shared {
-                Some(e) => Arc::clone(e) as Arc<dyn Rows>,
-                None => Arc::new(picked),
-            };
+        match shared {
+            // The writer's own vectors: nothing to copy.
+            Some(e) if self.proj.is_identity() => Arc::clone(e) as Arc<dyn Rows>,
+            _ if self.proj.is_identity() => Arc::new(OwnedRows::pick(embeddings, dim, ks)),
+            _ => Arc::new(OwnedRows::pick(embeddings, dim, ks).projected(&self.proj)),
         }
-        Arc::new(picked.projected(&self.proj))
     }
 
     /// Live episodes indexed.
