@@ -102,7 +102,7 @@ pub fn naive_correct(episodes: &[&Episode], params: &Params) -> Vec<Vec<f64>> {
                     let s: f64 = ea
                         .frame(i)
                         .iter()
-                        .zip(eb.frame(j))
+                        .zip(eb.frame(j).iter())
                         .map(|(x, y)| f64::from(*x) * f64::from(*y))
                         .sum();
                     if best.is_none_or(|(bs, bdg, _)| s > bs || (s == bs && dg < bdg)) {

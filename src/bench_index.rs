@@ -250,13 +250,7 @@ pub fn bench_agreement(cfg: &AgreementConfig, progress: &mut dyn FnMut(&str)) ->
         let input = if *f16 {
             rounded = episodes
                 .iter()
-                .map(|e| {
-                    let mut e = e.clone();
-                    for v in &mut e.embeddings {
-                        *v = half::f16::from_f32(*v).to_f32();
-                    }
-                    e
-                })
+                .map(|e| e.clone().with_precision(crate::vectors::Precision::F16))
                 .collect::<Vec<_>>();
             &rounded
         } else {

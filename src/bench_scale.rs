@@ -31,6 +31,8 @@ pub struct ScaleConfig {
     pub window: usize,
     /// Published versions the corpus keeps (`server.keep_versions`).
     pub keep_versions: usize,
+    /// How the corpus holds its embeddings (`engine.vectors`).
+    pub vectors: crate::vectors::Precision,
     pub data_dir: std::path::PathBuf,
 }
 
@@ -94,7 +96,7 @@ pub fn bench_scale(
     cfg: &ScaleConfig,
     progress: &mut dyn FnMut(usize),
 ) -> Result<ScaleReport, String> {
-    let opened = Store::open(&cfg.data_dir).map_err(|e| e.to_string())?;
+    let opened = Store::open_at(&cfg.data_dir, cfg.vectors).map_err(|e| e.to_string())?;
     if !opened.episodes.is_empty() {
         return Err(format!(
             "{} is not empty: bench scale needs a fresh data directory",
@@ -107,6 +109,7 @@ pub fn bench_scale(
         keep_versions: cfg.keep_versions,
         engine: cfg.engine,
         checkpoint_every: 0,
+        vectors: cfg.vectors,
     };
     let (handle, writer, _) = corpus::start(opened, opts).map_err(|e| e.to_string())?;
     let rt = tokio::runtime::Builder::new_current_thread()
@@ -176,7 +179,7 @@ pub fn bench_scale(
     let peak = peak_rss_mib();
     let _ = std::fs::remove_file(cfg.data_dir.join("labels-at-shutdown.json"));
     let t = Instant::now();
-    let opened = Store::open(&cfg.data_dir).map_err(|e| e.to_string())?;
+    let opened = Store::open_at(&cfg.data_dir, cfg.vectors).map_err(|e| e.to_string())?;
     let (handle, writer, _) = corpus::start(opened, opts).map_err(|e| e.to_string())?;
     let restart_seconds = t.elapsed().as_secs_f64();
     drop(handle);

@@ -155,6 +155,9 @@ pub struct EngineConfig {
     pub positive_frac: f64,
     /// Worker threads of the similarity products (0: the machine's cores).
     pub threads: usize,
+    /// How embeddings are held in memory: `f32` as given, or `f16` (half the memory; each
+    /// episode rounded once where it enters, see [`crate::vectors`]).
+    pub vectors: crate::vectors::Precision,
 }
 
 impl Default for EngineConfig {
@@ -171,6 +174,7 @@ impl Default for EngineConfig {
             horizon: p.horizon,
             positive_frac: p.positive_frac,
             threads: 0,
+            vectors: crate::vectors::Precision::F32,
         }
     }
 }
@@ -367,6 +371,9 @@ impl Config {
         }
         if let Some(v) = env("URVC_THREADS") {
             e.threads = parse("URVC_THREADS", &v)?;
+        }
+        if let Some(v) = env("URVC_VECTORS") {
+            e.vectors = parse("URVC_VECTORS", &v)?;
         }
         Ok(())
     }

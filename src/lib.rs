@@ -20,6 +20,8 @@
 //! - [`bench`]: the measurements behind `urvc bench …` (throughput as ratios against a
 //!   baseline run in the same process).
 //! - [`config`]: the service's configuration: defaults, `config/urvc.toml`, `URVC_…` env, flags.
+//! - [`vectors`]: embeddings held as f32 or, with `engine.vectors = "f16"`, rounded to f16
+//!   once where they enter (half the memory; the one place labels change).
 //! - [`store`]: durable state — SQLite for episodes, versions and stats history, append-only
 //!   vector segments read through mmap; fsync before acknowledgement, orphans trimmed at open.
 //! - [`corpus`]: the single writer that applies ingests and deletions incrementally (equal to
@@ -54,3 +56,4 @@ pub mod ingest;
 pub mod model;
 pub mod store;
 pub mod synth;
+pub mod vectors;

@@ -205,6 +205,13 @@ enum BenchCommand {
         /// Published versions kept in memory (as `server.keep_versions`; part of the peak).
         #[arg(long, default_value_t = urvc::config::ServerConfig::default().keep_versions)]
         keep_versions: usize,
+        /// How the corpus holds its embeddings (`engine.vectors`: f32 or f16).
+        #[arg(long, default_value = "f32")]
+        vectors: urvc::vectors::Precision,
+        /// Further `[engine.index]` keys, `key=value,...` (e.g. `insert_stride=3,links=8`),
+        /// applied after the flags above.
+        #[arg(long)]
+        index: Option<String>,
         /// A fresh data directory [default: a temporary one, removed after].
         #[arg(long)]
         data_dir: Option<PathBuf>,
@@ -340,6 +347,10 @@ struct EngineArgs {
     /// Worker threads for the similarity products [default: the machine's cores].
     #[arg(long)]
     threads: Option<usize>,
+    /// How the embeddings are held: f32 as given, or rounded to f16 (half the memory; as
+    /// `engine.vectors` of `urvc serve`, whose labels this then reproduces).
+    #[arg(long, default_value = "f32")]
+    vectors: urvc::vectors::Precision,
     /// hnsw: frames sampled to fit the graphs' projection; a task is matched exactly until it
     /// holds this many frames (as `urvc serve` with `engine.kind = "hnsw"`).
     #[arg(long, default_value_t = urvc::index::IndexParams::default().fit_frames, help_heading = "hnsw engine")]
@@ -522,7 +533,7 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Correct { io, output, engine } => {
             let params = engine.params()?;
-            let episodes = load(&io.input)?;
+            let episodes = load(&io.input, engine.vectors)?;
             let res = correct(&episodes, &params, false, engine.threads(), engine.engine())?;
             write_lines(&output, |w| {
                 for l in res.labels_in_input_order(&episodes) {
@@ -539,7 +550,7 @@ fn run(cli: Cli) -> Result<()> {
             pretty,
         } => {
             let params = engine.params()?;
-            let mut episodes = load(&io.input)?;
+            let mut episodes = load(&io.input, engine.vectors)?;
             if let Some(t) = &task {
                 episodes.retain(|e| &e.task == t);
                 if episodes.is_empty() {
@@ -579,7 +590,7 @@ fn run(cli: Cli) -> Result<()> {
             engine,
         } => {
             let params = engine.params()?;
-            let episodes = load(&io.input)?;
+            let episodes = load(&io.input, engine.vectors)?;
             let mut tasks: Vec<&str> = Vec::new();
             for e in &episodes {
                 if !tasks.contains(&e.task.as_str()) {
@@ -941,6 +952,8 @@ fn run(cli: Cli) -> Result<()> {
                     query_stride,
                     match_radius,
                     keep_versions,
+                    vectors,
+                    index,
                     data_dir,
                 },
         } => {
@@ -953,6 +966,28 @@ fn run(cli: Cli) -> Result<()> {
             ec.index.episodes_per_query = episodes_per_query;
             ec.index.query_stride = query_stride;
             ec.index.match_radius = match_radius;
+            if let Some(extra) = index {
+                let mut fields = serde_json::to_value(ec.index)?;
+                let (_, over, f16) = urvc::bench_index::parse_variant(&format!("index:{extra}"))
+                    .map_err(BadInput)?;
+                if f16 {
+                    return Err(BadInput(
+                        "--index: use --vectors f16 to hold vectors in f16".into(),
+                    )
+                    .into());
+                }
+                // Only the keys given: the flags above keep theirs.
+                let given = serde_json::to_value(over)?;
+                for set in extra.split(',') {
+                    if let Some((k, _)) = set.split_once('=') {
+                        let k = k.trim();
+                        if let (Some(m), Some(v)) = (fields.as_object_mut(), given.get(k)) {
+                            m.insert(k.to_string(), v.clone());
+                        }
+                    }
+                }
+                ec.index = serde_json::from_value(fields)?;
+            }
             let tmp;
             let a_data_dir_was_given = data_dir.is_some();
             let dir = match data_dir {
@@ -974,6 +1009,7 @@ fn run(cli: Cli) -> Result<()> {
                 checkpoints: vec![100, 300, 1000, 2000, 3000, 5000, 10_000, 30_000],
                 window: 50,
                 keep_versions: keep_versions.max(1),
+                vectors,
                 data_dir: dir.clone(),
             };
             let bar = ProgressBar::new(episodes as u64).with_style(
@@ -1160,7 +1196,8 @@ fn correct(
     })
 }
 
-fn load(path: &Path) -> Result<Vec<Episode>> {
+/// The episodes of a JSON Lines file (or stdin), held at `vectors`.
+fn load(path: &Path, vectors: urvc::vectors::Precision) -> Result<Vec<Episode>> {
     let reader: Box<dyn BufRead> = if path == Path::new("-") {
         if io::stdin().is_terminal() {
             eprintln!("urvc: reading episodes from stdin…");
@@ -1178,7 +1215,10 @@ fn load(path: &Path) -> Result<Vec<Episode>> {
     if episodes.is_empty() {
         return Err(BadInput(format!("{}: no episodes in the input", path.display())).into());
     }
-    Ok(episodes)
+    Ok(episodes
+        .into_iter()
+        .map(|e| e.with_precision(vectors))
+        .collect())
 }
 
 /// Writes to stdout (`-`) or atomically to a file: a temporary file renamed into place, so a

@@ -14,6 +14,8 @@ use base64::Engine as _;
 use serde::de::{self, DeserializeSeed, SeqAccess, Visitor};
 use serde::{Deserialize, Deserializer, Serialize};
 
+pub use crate::vectors::{EmbRef, Embeddings, Precision};
+
 /// The task of an episode that names none.
 pub const DEFAULT_TASK: &str = "default";
 /// Longest accepted `episode_id`.
@@ -57,8 +59,9 @@ pub struct Episode {
     pub task: String,
     /// Embedding dimension `D`.
     pub dim: usize,
-    /// `n × D` row-major, each row of unit L2 norm.
-    pub embeddings: Vec<f32>,
+    /// `n × D` row-major, each row of unit L2 norm (as validated; rounded to f16 where
+    /// `engine.vectors = "f16"`).
+    pub embeddings: Embeddings,
     /// Original frame index of each stored frame, strictly increasing.
     pub frame_index: Vec<u64>,
     /// Original recording length `T`, greater than every frame index.
@@ -78,9 +81,21 @@ impl Episode {
         self.frame_index.is_empty()
     }
 
-    /// The embedding of stored frame `k`.
-    pub fn frame(&self, k: usize) -> &[f32] {
-        &self.embeddings[k * self.dim..(k + 1) * self.dim]
+    /// The embedding of stored frame `k`, in f32 (borrowed unless the episode is held in
+    /// f16).
+    pub fn frame(&self, k: usize) -> std::borrow::Cow<'_, [f32]> {
+        self.embeddings
+            .view()
+            .slice(k * self.dim..(k + 1) * self.dim)
+            .f32()
+    }
+
+    /// The same episode with its embeddings held at `p` (see [`crate::vectors`]).
+    pub fn with_precision(mut self, p: Precision) -> Episode {
+        if self.embeddings.precision() != p {
+            self.embeddings = std::mem::take(&mut self.embeddings).into_precision(p);
+        }
+        self
     }
 
     /// Time labels `g_k = (idx_k + 1) / T` (SPEC §2).
@@ -100,6 +115,8 @@ impl Episode {
             task: Some(self.task.clone()),
             embeddings: Some(
                 self.embeddings
+                    .view()
+                    .f32()
                     .chunks(self.dim)
                     .map(<[f32]>::to_vec)
                     .collect(),
@@ -530,7 +547,7 @@ pub fn validate(record: EpisodeRecord) -> Result<Episode, InputError> {
         id,
         task,
         dim,
-        embeddings,
+        embeddings: Embeddings::F32(embeddings),
         frame_index,
         num_frames,
         progress_true: record.progress_true,
@@ -829,6 +846,6 @@ mod tests {
         assert_eq!(a.len(), 2);
         assert_eq!(a.embeddings, h.embeddings);
         let n = (5.0f64).sqrt();
-        assert!((f64::from(a.embeddings[0]) - 1.0 / n).abs() < 1e-7);
+        assert!((f64::from(a.embeddings.view().at(0).unwrap()) - 1.0 / n).abs() < 1e-7);
     }
 }

@@ -76,7 +76,7 @@ fn brute_force_representatives(
             }
             let s: f64 = f
                 .iter()
-                .zip(e.frame(j))
+                .zip(e.frame(j).iter())
                 .map(|(a, b)| f64::from(*a) * f64::from(*b))
                 .sum();
             let d = (gj - gq).abs();

@@ -411,7 +411,7 @@ fn match_state_grows_and_shrinks_to_the_batch_answer() {
             .iter()
             .zip(&g)
             .map(|(e, g)| EpisodeView {
-                embeddings: &e.embeddings,
+                embeddings: e.embeddings.view(),
                 g,
                 dim: e.dim,
             })

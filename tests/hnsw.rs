@@ -588,3 +588,77 @@ fn exports_of_past_hnsw_versions_recompute_what_was_served() {
         "on this corpus hnsw and exact differ, so the test tells them apart"
     );
 }
+
+/// With `engine.vectors = "f16"` the service holds every episode rounded to f16 and serves
+/// what `urvc correct --vectors f16` computes; the labels stay within a small distance of
+/// f32's, `/v1/stats` says how the vectors are held, an export recomputes what was served,
+/// and the store keeps the rounded values: a restart at f32 refuses the f16 checkpoint (with
+/// a log line) and, recomputing from the store, serves the same labels again.
+#[test]
+fn vectors_held_in_f16_serve_what_batch_computes_at_f16() {
+    let config = SERVE_CONFIG.replacen("[engine]\n", "[engine]\nvectors = \"f16\"\n", 1);
+    let (tmp, server, all) = serve_thirty(&config);
+    let order: Vec<String> = all[..30].iter().map(|r| r.episode_id.clone()).collect();
+    let mut f16_args = BATCH_ARGS.to_vec();
+    f16_args.extend(["--vectors", "f16"]);
+    assert_server_matches_batch(&server, tmp.path(), &all, &order, &f16_args);
+    let (s, v) = server.get("/v1/stats?task=default");
+    assert_eq!(s, 200, "{v}");
+    let stats = if v.is_array() { v[0].clone() } else { v };
+    assert_eq!(stats["vectors"], "f16", "{stats}");
+
+    let recs: Vec<_> = all[..30].iter().collect();
+    let f32_labels = batch_labels(tmp.path(), &recs, BATCH_ARGS);
+    let served: Vec<_> = order.iter().map(|id| server.labels(id)).collect();
+    let (mut sum, mut n, mut worst) = (0.0f64, 0usize, 0.0f64);
+    for l in &served {
+        for (a, b) in l
+            .corrected
+            .iter()
+            .zip(f32_labels[&l.episode_id].corrected.iter())
+        {
+            let d = (a - b).abs();
+            sum += d;
+            n += 1;
+            worst = worst.max(d);
+        }
+    }
+    let mae = sum / n as f64;
+    assert!(
+        mae < 0.01,
+        "f16 moved the labels by {mae} on average (worst {worst})"
+    );
+
+    let out = tmp.path().join("f16.jsonl");
+    let st = std::process::Command::new(BIN)
+        .args(["export", "--format", "jsonl", "--data-dir"])
+        .arg(tmp.path().join("data"))
+        .arg("--output")
+        .arg(&out)
+        .output()
+        .expect("run urvc export");
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let text = std::fs::read_to_string(&out).expect("export");
+    for (line, s) in text.lines().zip(&served) {
+        let e: urvc::model::Labels = serde_json::from_str(line).expect("labels line");
+        assert_eq!(e.episode_id, s.episode_id);
+        assert_eq!(e.corrected, s.corrected, "{}", e.episode_id);
+    }
+
+    assert!(server.terminate(), "clean shutdown");
+    let from = server_log_len(tmp.path());
+    let cfg = tmp.path().join("urvc.toml");
+    std::fs::write(&cfg, SERVE_CONFIG).expect("config");
+    let cfg_arg = cfg.to_string_lossy().to_string();
+    let server = Server::start(tmp.path(), &[], &["--config", &cfg_arg]);
+    let log = log_since(&server, from);
+    assert!(
+        log.contains("made with vectors held in f16, this run holds them in f32"),
+        "{log}"
+    );
+    same_labels(&server, &served, "restarted at f32 on the rounded store");
+}

@@ -218,5 +218,5 @@ fn defaults_follow_the_spec() {
     assert_eq!(e.frame_index, vec![0, 1]);
     assert_eq!(e.num_frames, 2);
     assert_eq!(e.time_labels(), vec![0.5, 1.0]);
-    assert_eq!(e.embeddings, vec![0.6, 0.8, 0.0, 1.0]);
+    assert_eq!(e.embeddings, vec![0.6, 0.8, 0.0, 1.0].into());
 }

@@ -141,9 +141,10 @@ pub async fn serve(
         keep_versions: config.server.keep_versions,
         engine: crate::corpus::EngineMode::from_config(&config.engine),
         checkpoint_every: config.engine.checkpoint_every,
+        vectors: config.engine.vectors,
     };
     let (corpus, writer, startup) = tokio::task::spawn_blocking(move || {
-        let opened = Store::open(&data_dir)?;
+        let opened = Store::open_at(&data_dir, opts.vectors)?;
         if opened.orphan_bytes > 0 {
             tracing::warn!(
                 bytes = opened.orphan_bytes,

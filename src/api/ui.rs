@@ -364,7 +364,7 @@ fn matches_of(snap: &Snapshot, id: &str, k: usize) -> Result<Vec<u8>, ApiError> 
             if !in_band(gj, gi, p.tau) {
                 continue;
             }
-            let sim = dot_f64(f, oe.episode.frame(j));
+            let sim = dot_f64(&f, &oe.episode.frame(j));
             let dg = (gj - gi).abs();
             let better = match best {
                 None => true,

@@ -36,11 +36,11 @@ use std::sync::Arc;
 use bincode::Options;
 use serde::{Deserialize, Serialize};
 
-use super::{episode_of, EngineMode, Kept, Member, TaskState, Writer};
+use super::{episode_of, CorpusOptions, EngineMode, Kept, Member, TaskState, Writer};
 use crate::correct::matches::Slot;
 use crate::index::persist::{file_sum, io_err, write_atomically, FileSum, IndexFile, PersistError};
 use crate::index::{IndexParams, TaskIndex};
-use crate::model::Params;
+use crate::model::{Params, Precision};
 use crate::store::StoredEpisode;
 
 /// Directory under the data directory.
@@ -61,6 +61,9 @@ struct Manifest {
     corpus_version: u64,
     params: Params,
     engine: EngineKey,
+    /// How the vectors were held (checkpoints from before the setting were f32).
+    #[serde(default)]
+    vectors: Precision,
     tasks: Vec<TaskEntry>,
 }
 
@@ -211,6 +214,7 @@ pub(super) fn save(w: &Writer) -> Result<Option<PathBuf>, PersistError> {
         corpus_version: w.version,
         params: w.opts.params,
         engine,
+        vectors: w.opts.vectors,
         tasks,
     };
     let text =
@@ -239,12 +243,11 @@ pub(super) fn save(w: &Writer) -> Result<Option<PathBuf>, PersistError> {
 /// logged.
 pub(super) fn load(
     data_dir: &Path,
-    params: &Params,
-    engine: &EngineMode,
+    opts: &CorpusOptions,
     store_version: u64,
     episodes: &[StoredEpisode],
 ) -> Option<Checkpoint> {
-    let key = engine_key(engine)?;
+    let key = engine_key(&opts.engine)?;
     let root = data_dir.join(DIR);
     let name = match std::fs::read_to_string(root.join(CURRENT)) {
         Ok(n) => n.trim().to_string(),
@@ -259,7 +262,7 @@ pub(super) fn load(
             return None;
         }
     };
-    match check(&root, &name, params, &key, store_version, episodes) {
+    match check(&root, &name, opts, &key, store_version, episodes) {
         Ok(c) => Some(c),
         Err(why) => {
             tracing::warn!(checkpoint = %name, "index checkpoint not used ({why}): the hnsw state is rebuilt from the store");
@@ -271,7 +274,7 @@ pub(super) fn load(
 fn check(
     root: &Path,
     name: &str,
-    params: &Params,
+    opts: &CorpusOptions,
     key: &EngineKey,
     store_version: u64,
     episodes: &[StoredEpisode],
@@ -285,8 +288,15 @@ fn check(
     if m.format != FORMAT {
         return Err(format!("format {} (this build writes {FORMAT})", m.format));
     }
-    if m.params != *params || m.engine != *key {
+    if m.params != opts.params || m.engine != *key {
         return Err("made with other engine parameters".into());
+    }
+    if m.vectors != opts.vectors {
+        return Err(format!(
+            "made with vectors held in {}, this run holds them in {}",
+            m.vectors.as_str(),
+            opts.vectors.as_str()
+        ));
     }
     if m.corpus_version > store_version {
         return Err(format!(

@@ -32,7 +32,9 @@ use crate::correct::exact::{match_pair_rows, EpisodeView, MatchParams, PairMatch
 use crate::correct::matches::Slot;
 use crate::correct::metrics::{self, TaskStats};
 use crate::index::{Candidate, IndexParams, TaskIndex, ToIndex};
-use crate::model::{check_task_dim, Episode, InputError, InputErrorKind, Labels, Params};
+use crate::model::{
+    check_task_dim, EmbRef, Episode, InputError, InputErrorKind, Labels, Params, Precision,
+};
 use crate::store::{content_hash, Opened, Store, StoreError, StoredEpisode};
 
 /// Why a write was refused or failed. Refusals leave the corpus unchanged.
@@ -354,6 +356,9 @@ pub struct CorpusOptions {
     /// With the hnsw engine: the writer checkpoints its state (graphs and match state) every
     /// this many versions and at a clean shutdown; 0: at a clean shutdown only.
     pub checkpoint_every: u64,
+    /// How episodes' embeddings are held (the store must be opened at the same: see
+    /// [`Store::open_at`]); ingested episodes are rounded to it before anything else.
+    pub vectors: Precision,
 }
 
 /// What start-up rebuilt.
@@ -383,9 +388,9 @@ pub fn start(
     let n = opened.episodes.len();
     let frames = opened.episodes.iter().map(|e| e.episode.len()).sum();
     let version = opened.version;
-    let saved = load_saved_labels(&dir, version, &opts.params, &opened.episodes);
+    let saved = load_saved_labels(&dir, version, &opts, &opened.episodes);
     let from_saved = saved.is_some();
-    let ckpt = checkpoint::load(&dir, &opts.params, &opts.engine, version, &opened.episodes);
+    let ckpt = checkpoint::load(&dir, &opts, version, &opened.episodes);
     let from_checkpoint = ckpt.as_ref().map(|c| c.corpus_version);
     let mut writer = Writer::new(opened.store, opts, version, Arc::clone(&shared));
     let episodes = opened.episodes;
@@ -472,6 +477,9 @@ const SAVED_LABELS: &str = "labels-at-shutdown.json";
 struct SavedLabels {
     corpus_version: u64,
     params: Params,
+    /// How the vectors were held (files from before the setting were f32).
+    #[serde(default)]
+    vectors: Precision,
     tasks: Vec<SavedTask>,
 }
 
@@ -487,7 +495,12 @@ struct SavedTask {
 
 /// Saves the latest version's labels (write to a temporary file, fsync, rename), so that
 /// the next start can serve them before its match state is rebuilt.
-fn save_labels(dir: &std::path::Path, snap: &Snapshot, params: &Params) -> std::io::Result<()> {
+fn save_labels(
+    dir: &std::path::Path,
+    snap: &Snapshot,
+    params: &Params,
+    vectors: Precision,
+) -> std::io::Result<()> {
     let tasks = snap
         .tasks
         .values()
@@ -506,6 +519,7 @@ fn save_labels(dir: &std::path::Path, snap: &Snapshot, params: &Params) -> std::
     let saved = SavedLabels {
         corpus_version: snap.version,
         params: *params,
+        vectors,
         tasks,
     };
     let tmp = dir.join(format!("{SAVED_LABELS}.tmp"));
@@ -525,7 +539,7 @@ fn save_labels(dir: &std::path::Path, snap: &Snapshot, params: &Params) -> std::
 fn load_saved_labels(
     dir: &std::path::Path,
     version: u64,
-    params: &Params,
+    opts: &CorpusOptions,
     episodes: &[StoredEpisode],
 ) -> Option<Snapshot> {
     let text = std::fs::read(dir.join(SAVED_LABELS)).ok()?;
@@ -536,7 +550,10 @@ fn load_saved_labels(
             return None;
         }
     };
-    if saved.corpus_version != version || saved.params != *params {
+    if saved.corpus_version != version
+        || saved.params != opts.params
+        || saved.vectors != opts.vectors
+    {
         return None;
     }
     let infos: BTreeMap<u64, Arc<EpisodeInfo>> = episodes
@@ -870,7 +887,7 @@ impl TaskState {
 
 fn view_of(members: &[Option<Member>], slot: Slot) -> Option<EpisodeView<'_>> {
     members.get(slot as usize)?.as_ref().map(|m| EpisodeView {
-        embeddings: &m.episode.embeddings,
+        embeddings: m.episode.embeddings.view(),
         g: &m.g,
         dim: m.episode.dim,
     })
@@ -982,7 +999,12 @@ impl Writer {
             self.checkpoint();
         }
         let latest = self.latest();
-        match save_labels(self.store.dir(), &latest, &self.opts.params) {
+        match save_labels(
+            self.store.dir(),
+            &latest,
+            &self.opts.params,
+            self.opts.vectors,
+        ) {
             Ok(()) => tracing::info!(
                 version = self.version,
                 "writer stopped: every write is flushed, labels saved for a fast restart"
@@ -1001,6 +1023,12 @@ impl Writer {
             Some(l) => e.at_line(l),
             None => e,
         };
+        // Held (and stored, hashed and compared) as the corpus holds them.
+        let p = self.opts.vectors;
+        let episodes: Vec<(Episode, Option<usize>)> = episodes
+            .into_iter()
+            .map(|(e, line)| (e.with_precision(p), line))
+            .collect();
         // Check everything before anything is stored: the request is all-or-nothing.
         let mut task_dim = self.task_dim.clone();
         let mut seen: HashMap<&str, Option<usize>> = HashMap::new();
@@ -1156,6 +1184,8 @@ impl Writer {
         ts.poll_rebuilds();
         let slot = ts.members.len() as Slot;
         let n = episode.len();
+        // The new episode meets every candidate: widened once if it is held in f16.
+        let wide = episode.embeddings.view().f32();
         let earlier: Vec<Candidate> = match &ts.index {
             None => ts
                 .order
@@ -1163,7 +1193,7 @@ impl Writer {
                 .map(|&slot| Candidate { slot, rows: 0..n })
                 .collect(),
             Some(index) => index.candidates(EpisodeView {
-                embeddings: &episode.embeddings,
+                embeddings: EmbRef::F32(&wide),
                 g,
                 dim: episode.dim,
             }),
@@ -1175,7 +1205,7 @@ impl Writer {
             .map(|m| KEPT_PER_CAP * m.max(1));
         let pairs = {
             let b = EpisodeView {
-                embeddings: &episode.embeddings,
+                embeddings: EmbRef::F32(&wide),
                 g,
                 dim: episode.dim,
             };
@@ -1184,7 +1214,7 @@ impl Writer {
                 .filter_map(|c| Some((ts.members[c.slot as usize].as_ref()?, c.rows.clone())))
                 .map(|(m, rows)| {
                     let v = EpisodeView {
-                        embeddings: &m.episode.embeddings,
+                        embeddings: m.episode.embeddings.view(),
                         g: &m.g,
                         dim: m.episode.dim,
                     };
@@ -1296,7 +1326,7 @@ impl Writer {
         if let Some(index) = ts.index.as_mut() {
             if let Some(m) = ts.members.get(slot as usize).and_then(Option::as_ref) {
                 let v = EpisodeView {
-                    embeddings: &m.episode.embeddings,
+                    embeddings: m.episode.embeddings.view(),
                     g: &m.g,
                     dim: m.episode.dim,
                 };
@@ -1353,6 +1383,7 @@ impl Writer {
                 Some(ts) => {
                     let mut snap =
                         relabel(name, ts, &self.opts.params, self.version, self.opts.threads);
+                    snap.stats.vectors = Some(self.opts.vectors);
                     if let (Some(ix), EngineMode::Hnsw { switch_frames, .. }) =
                         (snap.stats.index.as_mut(), self.opts.engine)
                     {

@@ -16,12 +16,13 @@
 //! product, and the representative and the `ρ` test use that f64 score with SPEC's tie rules.
 
 use super::kernel::{band_products, Band, Kernel, Products};
+use crate::vectors::EmbRef;
 
 /// One episode as the engine sees it: unit-norm embeddings and time labels.
 #[derive(Debug, Clone, Copy)]
 pub struct EpisodeView<'a> {
-    /// `n × dim` row-major, unit rows.
-    pub embeddings: &'a [f32],
+    /// `n × dim` row-major, unit rows (f32, or f16 widened per pair).
+    pub embeddings: EmbRef<'a>,
     /// Time labels, non-decreasing (they are when frame indices increase).
     pub g: &'a [f64],
     pub dim: usize,
@@ -38,9 +39,19 @@ impl<'a> EpisodeView<'a> {
         self.g.is_empty()
     }
 
+    /// Row `k` of a view held in f32 (the tests' views are).
+    #[cfg(test)]
     fn row(&self, k: usize) -> &'a [f32] {
-        &self.embeddings[k * self.dim..(k + 1) * self.dim]
+        match self.embeddings {
+            EmbRef::F32(v) => &v[k * self.dim..(k + 1) * self.dim],
+            EmbRef::F16(_) => unreachable!("test views are f32"),
+        }
     }
+}
+
+/// Row `k` of `n × dim` values.
+fn row(values: &[f32], dim: usize, k: usize) -> &[f32] {
+    &values[k * dim..(k + 1) * dim]
 }
 
 /// A kept representative: frame `k` of the other episode, with its (f64-scored) similarity.
@@ -77,6 +88,9 @@ pub struct PairScratch {
     hi: Vec<usize>,
     col_lo: Vec<usize>,
     col_hi: Vec<usize>,
+    /// `a`'s and `b`'s values widened to f32 when they are held in f16.
+    wide_a: Vec<f32>,
+    wide_b: Vec<f32>,
     /// The products' implementation; detected on first use unless set.
     kernel: Option<Kernel>,
 }
@@ -271,8 +285,13 @@ pub fn match_pair(
         col_hi: &s.col_hi,
     };
     let kernel = *s.kernel.get_or_insert_with(Kernel::detect);
+    let (ea, eb) = (
+        a.embeddings.f32_in(&mut s.wide_a),
+        b.embeddings.f32_in(&mut s.wide_b),
+    );
+    let dim = a.dim;
     let p = &mut s.products;
-    band_products(kernel, a.embeddings, b.embeddings, a.dim, band, any, p);
+    band_products(kernel, ea, eb, dim, band, any, p);
     out.computed_pairs = p.computed;
 
     let decide = Decide {
@@ -290,14 +309,14 @@ pub fn match_pair(
         let m1 = p.cols.m1[j];
         out.b_best_band[j] = m1;
         if m1 >= floor {
-            let q = b.row(j);
+            let q = row(eb, dim, j);
             out.b_in_a[j] = if p.cols.m2[j] < m1 - decide.margin {
                 let i = p.cols.arg[j] as usize;
-                decide.single(q, a.row(i), i, m1)
+                decide.single(q, row(ea, dim, i), i, m1)
             } else {
                 let cut = m1 - decide.margin;
                 let nominees = (s.col_lo[j]..s.col_hi[j]).filter(|&i| sims[i * nbp + j] >= cut);
-                choose(nominees, |i| (q, a.row(i), a.g[i] - b.g[j]), mp.keep)
+                choose(nominees, |i| (q, row(ea, dim, i), a.g[i] - b.g[j]), mp.keep)
             };
         }
     }
@@ -305,15 +324,15 @@ pub fn match_pair(
         let m1 = p.rows.m1[i];
         out.a_best_band[i] = m1;
         if m1 >= floor {
-            let q = a.row(i);
+            let q = row(ea, dim, i);
             out.a_in_b[i] = if p.rows.m2[i] < m1 - decide.margin {
                 let j = p.rows.arg[i] as usize;
-                decide.single(q, b.row(j), j, m1)
+                decide.single(q, row(eb, dim, j), j, m1)
             } else {
                 let cut = m1 - decide.margin;
-                let row = &sims[i * nbp..];
-                let nominees = (s.lo[i]..s.hi[i]).filter(|&j| row[j] >= cut);
-                choose(nominees, |j| (q, b.row(j), b.g[j] - a.g[i]), mp.keep)
+                let sims_i = &sims[i * nbp..];
+                let nominees = (s.lo[i]..s.hi[i]).filter(|&j| sims_i[j] >= cut);
+                choose(nominees, |j| (q, row(eb, dim, j), b.g[j] - a.g[i]), mp.keep)
             };
         }
     }
@@ -354,7 +373,7 @@ pub fn match_pair_rows(
         return match_pair(a, b, mp, scratch);
     }
     let window = EpisodeView {
-        embeddings: &b.embeddings[lo * b.dim..hi * b.dim],
+        embeddings: b.embeddings.slice(lo * b.dim..hi * b.dim),
         g: &b.g[lo..hi],
         dim: b.dim,
     };
@@ -589,8 +608,8 @@ mod tests {
                     eb[to * dim..(to + 1) * dim].copy_from_slice(&ea[from * dim..(from + 1) * dim]);
                 }
             }
-            let a = EpisodeView { embeddings: &ea, g: &ga, dim };
-            let b = EpisodeView { embeddings: &eb, g: &gb, dim };
+            let a = EpisodeView { embeddings: (&ea).into(), g: &ga, dim };
+            let b = EpisodeView { embeddings: (&eb).into(), g: &gb, dim };
             let mp = MatchParams {
                 tau: f64::from(tau_eighths) / 8.0,
                 keep,
@@ -625,6 +644,100 @@ mod tests {
         }
     }
 
+    /// Views held in f16 match exactly as f32 views of the same (widened) values: the
+    /// products see the same numbers, so every representative, score and maximum is equal.
+    #[test]
+    fn f16_views_match_as_their_widened_f32_values() {
+        use crate::vectors::{Embeddings, Precision};
+        let (na, nb, dim) = (23, 31, 37);
+        let ga: Vec<f64> = (1..=na).map(|k| k as f64 / na as f64).collect();
+        let gb: Vec<f64> = (1..=nb).map(|k| k as f64 / nb as f64).collect();
+        let half = |v: Vec<f32>| Embeddings::F32(v).into_precision(Precision::F16);
+        let (ha, hb) = (
+            half(episode(7, na, dim, &[])),
+            half(episode(8, nb, dim, &[])),
+        );
+        let (wa, wb) = (ha.view().to_f32_vec(), hb.view().to_f32_vec());
+        let mp = MatchParams {
+            tau: 0.3,
+            keep: 0.2,
+            rho: 0.2,
+            coverage_any: true,
+            exact_scores: false,
+        };
+        for kernel in Kernel::available() {
+            let mut s = PairScratch::with_kernel(kernel);
+            let wide = match_pair(
+                EpisodeView {
+                    embeddings: (&wa).into(),
+                    g: &ga,
+                    dim,
+                },
+                EpisodeView {
+                    embeddings: (&wb).into(),
+                    g: &gb,
+                    dim,
+                },
+                &mp,
+                &mut s,
+            );
+            let held = match_pair(
+                EpisodeView {
+                    embeddings: ha.view(),
+                    g: &ga,
+                    dim,
+                },
+                EpisodeView {
+                    embeddings: hb.view(),
+                    g: &gb,
+                    dim,
+                },
+                &mp,
+                &mut s,
+            );
+            assert!(
+                wide.a_in_b.iter().flatten().count() > 0,
+                "some representatives"
+            );
+            assert_eq!(held.a_in_b, wide.a_in_b, "{kernel:?}");
+            assert_eq!(held.b_in_a, wide.b_in_a, "{kernel:?}");
+            assert_eq!(held.a_best_band, wide.a_best_band);
+            assert_eq!(held.b_best_any, wide.b_best_any);
+            let window = match_pair_rows(
+                EpisodeView {
+                    embeddings: ha.view(),
+                    g: &ga,
+                    dim,
+                },
+                EpisodeView {
+                    embeddings: hb.view(),
+                    g: &gb,
+                    dim,
+                },
+                5..20,
+                &mp,
+                &mut s,
+            );
+            let wide_window = match_pair_rows(
+                EpisodeView {
+                    embeddings: (&wa).into(),
+                    g: &ga,
+                    dim,
+                },
+                EpisodeView {
+                    embeddings: (&wb).into(),
+                    g: &gb,
+                    dim,
+                },
+                5..20,
+                &mp,
+                &mut s,
+            );
+            assert_eq!(window.a_in_b, wide_window.a_in_b);
+            assert_eq!(window.b_in_a, wide_window.b_in_a);
+        }
+    }
+
     proptest::proptest! {
         #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
 
@@ -644,8 +757,8 @@ mod tests {
             let ga: Vec<f64> = (1..=na).map(|k| k as f64 / na as f64).collect();
             let gb: Vec<f64> = (1..=nb).map(|k| k as f64 / nb as f64).collect();
             let (ea, eb) = (episode(seed, na, dim, &[]), episode(seed ^ 0x5A5A, nb, dim, &[]));
-            let a = EpisodeView { embeddings: &ea, g: &ga, dim };
-            let b = EpisodeView { embeddings: &eb, g: &gb, dim };
+            let a = EpisodeView { embeddings: (&ea).into(), g: &ga, dim };
+            let b = EpisodeView { embeddings: (&eb).into(), g: &gb, dim };
             let mp = MatchParams { tau: 0.3, keep: 0.5, rho: 0.5, coverage_any: false, exact_scores };
             let mut scratch = PairScratch::default();
             let whole = match_pair(a, b, &mp, &mut scratch);
@@ -663,7 +776,7 @@ mod tests {
             }
             let (lo, hi) = (from.min(nb), (from + len).min(nb));
             let cut_e = &eb[lo * dim..hi * dim];
-            let cut = EpisodeView { embeddings: cut_e, g: &gb[lo..hi], dim };
+            let cut = EpisodeView { embeddings: cut_e.into(), g: &gb[lo..hi], dim };
             for (i, &g) in ga.iter().enumerate() {
                 let want = naive_rep(a.row(i), g, &cut, mp.tau, mp.keep).map(|r| r.k as usize + lo);
                 proptest::prop_assert_eq!(part.a_in_b[i].map(|r| r.k as usize), want, "a frame {}", i);

@@ -79,6 +79,10 @@ pub struct TaskStats {
     /// With the hnsw engine: the task's graphs (the service reports them).
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub index: Option<crate::index::IndexStats>,
+    /// How the embeddings were held (`engine.vectors`; the service reports it, pinned
+    /// exports read it back to recompute the same labels).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub vectors: Option<crate::vectors::Precision>,
 }
 
 /// The key of a coverage threshold: two decimals at least (`0.90`), three when needed.
@@ -362,6 +366,7 @@ pub fn aggregate(
         diagnostics: None,
         engine: None,
         index: None,
+        vectors: None,
     }
 }
 

@@ -191,7 +191,9 @@ pub fn correct_task(
         .enumerate()
         .zip(&g)
         .map(|((i, e), g)| EpisodeView {
-            embeddings: transformed.as_ref().map_or(&e.embeddings, |t| &t[i]),
+            embeddings: transformed
+                .as_ref()
+                .map_or(e.embeddings.view(), |t| crate::vectors::EmbRef::F32(&t[i])),
             g,
             dim: e.dim,
         })

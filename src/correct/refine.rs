@@ -22,7 +22,7 @@ pub fn transform(episodes: &[&Episode], whiten: bool) -> Vec<Vec<f32>> {
     let n: usize = episodes.iter().map(|e| e.len()).sum();
     let mut mean = vec![0.0f64; dim];
     for e in episodes {
-        for row in e.embeddings.chunks_exact(dim) {
+        for row in e.embeddings.view().f32().chunks_exact(dim) {
             for (m, &v) in mean.iter_mut().zip(row) {
                 *m += f64::from(v);
             }
@@ -33,6 +33,8 @@ pub fn transform(episodes: &[&Episode], whiten: bool) -> Vec<Vec<f32>> {
         .iter()
         .map(|e| {
             e.embeddings
+                .view()
+                .f32()
                 .chunks_exact(dim)
                 .flat_map(|row| row.iter().zip(&mean).map(|(&v, m)| f64::from(v) - m))
                 .collect()

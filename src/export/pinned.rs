@@ -21,7 +21,7 @@ use rusqlite::{params, Connection, OpenFlags, OptionalExtension};
 
 use super::{ExportCorpus, ExportEpisode, ExportError, ExportTask};
 use crate::correct::{correct_task, Engine, RunOptions};
-use crate::model::{Episode, Params};
+use crate::model::{Episode, Params, Precision};
 use crate::store::{decode_episode, Row, EPISODE_COLUMNS};
 
 fn store_err(dir: &Path, message: impl std::fmt::Display) -> ExportError {
@@ -114,7 +114,7 @@ impl StoreAtRest {
                 return Err(ExportError::UnknownTask(t.to_string()));
             }
         }
-        let mut params_of: HashMap<String, (Params, Engine)> = HashMap::new();
+        let mut params_of: HashMap<String, (Params, Engine, Precision)> = HashMap::new();
         for r in &rows {
             if params_of.contains_key(&r.task) {
                 continue;
@@ -136,7 +136,12 @@ impl StoreAtRest {
                     task: r.task.clone(),
                     version: v,
                 })?;
-            params_of.insert(r.task.clone(), (params, engine_of(stats.as_ref())));
+            // As the service held the vectors (recorded since the setting; f32 before it).
+            let vectors = stats
+                .as_ref()
+                .and_then(|s| serde_json::from_value::<Precision>(s.get("vectors")?.clone()).ok())
+                .unwrap_or_default();
+            params_of.insert(r.task.clone(), (params, engine_of(stats.as_ref()), vectors));
         }
         drop(tx);
         let mut files: HashMap<u32, File> = HashMap::new();
@@ -144,7 +149,8 @@ impl StoreAtRest {
         let mut order = Vec::with_capacity(rows.len());
         for row in rows {
             order.push(row.id.clone());
-            episodes.push(self.read_episode(row, &mut files)?);
+            let vectors = params_of.get(&row.task).map_or(Precision::F32, |p| p.2);
+            episodes.push(self.read_episode(row, &mut files)?.with_precision(vectors));
         }
         let mut tasks = std::collections::BTreeMap::new();
         let mut by_task: std::collections::BTreeMap<&str, Vec<&Episode>> = Default::default();
@@ -152,7 +158,7 @@ impl StoreAtRest {
             by_task.entry(e.task.as_str()).or_default().push(e);
         }
         for (name, eps) in by_task {
-            let (params, engine) = params_of[name];
+            let (params, engine, _) = params_of[name];
             let result = correct_task(
                 name,
                 &eps,

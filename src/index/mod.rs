@@ -45,6 +45,7 @@ use serde::{Deserialize, Serialize};
 use crate::correct::exact::{in_band, EpisodeView};
 use crate::correct::matches::Slot;
 use crate::model::Episode;
+use crate::vectors::EmbRef;
 pub use projection::Projection;
 use rows::{key, with_query, OwnedRows, Rows, SharedL2, VectorTable, QUERY};
 
@@ -343,7 +344,7 @@ impl TaskIndex {
     /// when there is no projection and it is given, else a copy of those frames (projected).
     fn rows_of(
         &self,
-        embeddings: &[f32],
+        embeddings: EmbRef<'_>,
         dim: usize,
         shared: Option<&Arc<Episode>>,
         ks: Vec<u32>,
@@ -609,9 +610,9 @@ impl TaskIndex {
         }
         let mut y = Vec::new();
         let y: &[f32] = if self.proj.is_identity() {
-            view.embeddings
+            view.embeddings.f32_in(&mut y)
         } else {
-            self.proj.project(view.embeddings, &mut y);
+            self.proj.project(&view.embeddings.f32(), &mut y);
             &y
         };
         let mut queries: Vec<usize> = (0..n).step_by(self.params.query_stride).collect();
@@ -726,7 +727,9 @@ pub fn fit_projection(views: &[EpisodeView<'_>], params: &IndexParams) -> Projec
     for v in views {
         for k in 0..v.len() {
             if i.is_multiple_of(step) {
-                sample.extend_from_slice(&v.embeddings[k * dim..(k + 1) * dim]);
+                v.embeddings
+                    .slice(k * dim..(k + 1) * dim)
+                    .extend_f32(&mut sample);
             }
             i += 1;
         }
@@ -806,7 +809,7 @@ mod tests {
         let view = |s: Slot| -> Option<EpisodeView<'_>> {
             let e = eps.get(s as usize)?;
             Some(EpisodeView {
-                embeddings: &e.embeddings,
+                embeddings: e.embeddings.view(),
                 g: &gs[s as usize],
                 dim: e.dim,
             })

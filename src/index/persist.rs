@@ -185,7 +185,7 @@ impl TaskIndex {
             match source(s) {
                 Some(e) => {
                     let all = (0..e.len() as u32).collect();
-                    let rows = index.rows_of(&e.embeddings, e.dim, Some(&e), all);
+                    let rows = index.rows_of(e.embeddings.view(), e.dim, Some(&e), all);
                     index.table.set(s, Some(rows));
                 }
                 None if index.is_live(s) => {

@@ -20,6 +20,7 @@ use hnsw_rs::anndists::dist::{DistL2, Distance};
 
 use crate::correct::matches::Slot;
 use crate::model::Episode;
+use crate::vectors::{EmbRef, Embeddings};
 
 /// A frame's key as a graph point holds it: slot in the high 32 bits, frame index in the low.
 pub(crate) fn key(slot: Slot, k: u32) -> u64 {
@@ -35,51 +36,66 @@ pub(crate) const QUERY: u64 = u64::MAX;
 
 /// An episode's frames, by stored frame index.
 pub trait Rows: Send + Sync {
-    fn row(&self, k: usize) -> Option<&[f32]>;
+    fn row(&self, k: usize) -> Option<EmbRef<'_>>;
 }
 
 impl Rows for Episode {
-    fn row(&self, k: usize) -> Option<&[f32]> {
-        self.embeddings.get(k * self.dim..(k + 1) * self.dim)
+    fn row(&self, k: usize) -> Option<EmbRef<'_>> {
+        self.embeddings.view().get(k * self.dim..(k + 1) * self.dim)
     }
 }
 
-/// Some frames' rows, copied: frame `ks[i]`'s row is the `i`-th.
+/// Some frames' rows, copied (at the precision they were held in): frame `ks[i]`'s row is
+/// the `i`-th.
 pub(crate) struct OwnedRows {
     dim: usize,
     ks: Vec<u32>,
-    data: Vec<f32>,
+    data: Embeddings,
 }
 
 impl OwnedRows {
     /// Frames `ks` (increasing) of `rows` (`n × dim`, row-major).
-    pub(crate) fn pick(rows: &[f32], dim: usize, ks: Vec<u32>) -> OwnedRows {
-        let mut data = Vec::with_capacity(ks.len() * dim);
-        for &k in &ks {
-            let k = k as usize;
-            if let Some(r) = rows.get(k * dim..(k + 1) * dim) {
-                data.extend_from_slice(r);
+    pub(crate) fn pick(rows: EmbRef<'_>, dim: usize, ks: Vec<u32>) -> OwnedRows {
+        let picked = ks
+            .iter()
+            .filter_map(|&k| rows.get(k as usize * dim..(k as usize + 1) * dim));
+        let data = match rows {
+            EmbRef::F32(_) => {
+                let mut v = Vec::with_capacity(ks.len() * dim);
+                for r in picked {
+                    r.extend_f32(&mut v);
+                }
+                Embeddings::F32(v)
             }
-        }
+            EmbRef::F16(_) => {
+                let mut v = Vec::with_capacity(ks.len() * dim);
+                for r in picked {
+                    if let EmbRef::F16(h) = r {
+                        v.extend_from_slice(h);
+                    }
+                }
+                Embeddings::F16(v)
+            }
+        };
         OwnedRows { dim, ks, data }
     }
 
-    /// The same frames through `proj`.
+    /// The same frames through `proj` (in f32).
     pub(crate) fn projected(self, proj: &super::Projection) -> OwnedRows {
         let mut data = Vec::new();
-        proj.project(&self.data, &mut data);
+        proj.project(&self.data.view().f32(), &mut data);
         OwnedRows {
             dim: proj.out_dim,
             ks: self.ks,
-            data,
+            data: Embeddings::F32(data),
         }
     }
 }
 
 impl Rows for OwnedRows {
-    fn row(&self, k: usize) -> Option<&[f32]> {
+    fn row(&self, k: usize) -> Option<EmbRef<'_>> {
         let i = self.ks.binary_search(&u32::try_from(k).ok()?).ok()?;
-        self.data.get(i * self.dim..(i + 1) * self.dim)
+        self.data.view().get(i * self.dim..(i + 1) * self.dim)
     }
 }
 
@@ -121,6 +137,19 @@ impl VectorTable {
 
 thread_local! {
     static QUERY_ROW: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// Rows held in f16, widened for one distance evaluation.
+    static WIDE: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// `DistL2` between two rows, f16 ones widened (exactly) first.
+fn l2(x: EmbRef<'_>, y: EmbRef<'_>) -> f32 {
+    match (x, y) {
+        (EmbRef::F32(x), EmbRef::F32(y)) => DistL2 {}.eval(x, y),
+        _ => WIDE.with(|w| {
+            let (wx, wy) = &mut *w.borrow_mut();
+            DistL2 {}.eval(x.f32_in(wx), y.f32_in(wy))
+        }),
+    }
 }
 
 /// Runs `search` with `row` as the vector of [`QUERY`] on this thread.
@@ -147,7 +176,7 @@ impl Distance<u64> for SharedL2 {
             return f32::MAX;
         };
         let table = self.table.0.load();
-        let row = |key: u64| -> Option<&[f32]> {
+        let row = |key: u64| -> Option<EmbRef<'_>> {
             let (s, k) = unkey(key);
             table.get(s)?.as_ref()?.row(k)
         };
@@ -156,10 +185,10 @@ impl Distance<u64> for SharedL2 {
             let Some(r) = row(other) else {
                 return f32::MAX;
             };
-            return QUERY_ROW.with(|q| DistL2 {}.eval(&q.borrow(), r));
+            return QUERY_ROW.with(|q| l2(EmbRef::F32(&q.borrow()), r));
         }
         match (row(a), row(b)) {
-            (Some(x), Some(y)) => DistL2 {}.eval(x, y),
+            (Some(x), Some(y)) => l2(x, y),
             _ => f32::MAX,
         }
     }
@@ -188,7 +217,7 @@ mod tests {
     #[test]
     fn distance_reads_the_table_and_the_query() {
         let table = VectorTable::default();
-        let a = OwnedRows::pick(&[1.0, 0.0, 0.0, 1.0, 0.6, 0.8], 2, vec![0, 2]);
+        let a = OwnedRows::pick(EmbRef::F32(&[1.0, 0.0, 0.0, 1.0, 0.6, 0.8]), 2, vec![0, 2]);
         table.set(3, Some(Arc::new(a)));
         let d = SharedL2 {
             table: table.clone(),
@@ -210,5 +239,47 @@ mod tests {
         table.set(3, None);
         assert!(!table.has(3));
         assert_eq!(d.eval(&[key(3, 0)], &[key(3, 2)]), f32::MAX);
+    }
+
+    /// Rows held in f16 are measured as their widened f32 values, against each other, f32
+    /// rows and the query.
+    #[test]
+    fn f16_rows_are_measured_as_their_widened_values() {
+        use crate::vectors::Precision;
+        let v: Vec<f32> = (0..5 * 7)
+            .map(|i| ((i * 37 % 11) as f32 - 5.0) / 9.0)
+            .collect();
+        let half = Embeddings::F32(v.clone()).into_precision(Precision::F16);
+        let wide = half.view().to_f32_vec();
+        let table = VectorTable::default();
+        table.set(
+            0,
+            Some(Arc::new(OwnedRows::pick(half.view(), 7, vec![0, 1, 4]))),
+        );
+        table.set(
+            1,
+            Some(Arc::new(OwnedRows::pick(EmbRef::F32(&v), 7, vec![2, 3]))),
+        );
+        let d = SharedL2 {
+            table: table.clone(),
+        };
+        let r = |k: usize, x: &[f32]| x[k * 7..(k + 1) * 7].to_vec();
+        let l2 = |x: &[f32], y: &[f32]| DistL2 {}.eval(x, y);
+        assert_eq!(
+            d.eval(&[key(0, 0)], &[key(0, 4)]),
+            l2(&r(0, &wide), &r(4, &wide))
+        );
+        assert_eq!(
+            d.eval(&[key(0, 1)], &[key(1, 3)]),
+            l2(&r(1, &wide), &r(3, &v))
+        );
+        let q = r(2, &v);
+        let got = with_query(&q, || d.eval(&[QUERY], &[key(0, 4)]));
+        assert_eq!(got, l2(&q, &r(4, &wide)));
+        assert_ne!(
+            r(4, &wide),
+            r(4, &v),
+            "the rounding is visible in these values"
+        );
     }
 }

@@ -21,7 +21,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use rusqlite::{params, Connection, OptionalExtension};
 use rusqlite_migration::{Migrations, M};
 
-use crate::model::Episode;
+use crate::model::{Episode, Precision};
 use segment::Segments;
 
 /// Why the store failed; each names the file or the row at fault.
@@ -139,7 +139,7 @@ pub fn content_hash(e: &Episode) -> u64 {
     h.field(e.id.as_bytes());
     h.field(e.task.as_bytes());
     h.field(&(e.dim as u64).to_le_bytes());
-    h.field(&f32_bytes(&e.embeddings));
+    h.field(&f32_bytes(&e.embeddings.view().f32()));
     h.field(&u64_bytes(&e.frame_index));
     h.field(&e.num_frames.to_le_bytes());
     match &e.progress_true {
@@ -249,7 +249,7 @@ pub(crate) fn decode_episode(row: &Row, vectors: &[u8]) -> Result<Episode, &'sta
         id: row.id.clone(),
         task: row.task.clone(),
         dim: row.dim,
-        embeddings,
+        embeddings: embeddings.into(),
         frame_index,
         num_frames: row.num_frames,
         progress_true,
@@ -265,6 +265,12 @@ impl Store {
     /// Opens the store in `dir` (creating it), trims orphan vectors, and loads every live
     /// episode, verifying each against its content hash.
     pub fn open(dir: &Path) -> Result<Opened, StoreError> {
+        Store::open_at(dir, Precision::F32)
+    }
+
+    /// [`Store::open`], the episodes held at `precision` (each checked against its hash as
+    /// stored, then rounded: the corpus is never in memory at f32 as a whole).
+    pub fn open_at(dir: &Path, precision: Precision) -> Result<Opened, StoreError> {
         std::fs::create_dir_all(dir).map_err(|e| io_err(dir, "creating", e))?;
         let lock = lock_dir(dir)?;
         let conn = connect(dir)?;
@@ -308,7 +314,7 @@ impl Store {
                     v.insert(segments.map(row.segment)?)
                 }
             };
-            episodes.push(row_to_episode(row, map)?);
+            episodes.push(row_to_episode(row, map, precision)?);
         }
         Ok(Opened {
             store: Store {
@@ -338,7 +344,10 @@ impl Store {
     ) -> Result<Vec<u64>, StoreError> {
         let mut extents = Vec::with_capacity(episodes.len());
         for (e, _) in episodes {
-            extents.push(self.segments.append(&f32_bytes(&e.embeddings))?);
+            extents.push(
+                self.segments
+                    .append(&f32_bytes(&e.embeddings.view().f32()))?,
+            );
         }
         let tx = self.conn.transaction()?;
         let mut seqs = Vec::with_capacity(episodes.len());
@@ -420,7 +429,7 @@ impl Store {
     }
 }
 
-fn row_to_episode(row: Row, map: &[u8]) -> Result<StoredEpisode, StoreError> {
+fn row_to_episode(row: Row, map: &[u8], precision: Precision) -> Result<StoredEpisode, StoreError> {
     let bad =
         |what: &str| StoreError::Corrupt(format!("episode {:?} (seq {}): {what}", row.id, row.seq));
     let start = row.offset as usize;
@@ -429,6 +438,7 @@ fn row_to_episode(row: Row, map: &[u8]) -> Result<StoredEpisode, StoreError> {
         .ok_or_else(|| bad("vectors lie past the end of their segment"))?;
     let episode = decode_episode(&row, bytes).map_err(bad)?;
     let hash = content_hash(&episode);
+    let episode = episode.with_precision(precision);
     Ok(StoredEpisode {
         seq: row.seq,
         version_added: row.version_added,

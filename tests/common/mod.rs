@@ -91,7 +91,7 @@ pub fn oracle(episodes: &[Episode], p: &Params) -> Vec<(Vec<f64>, Vec<u32>)> {
                     if dg > p.tau {
                         continue;
                     }
-                    let s = dot(ea.frame(i), eb.frame(j));
+                    let s = dot(&ea.frame(i), &eb.frame(j));
                     let better = match best {
                         None => true,
                         Some((bs, bdg, _)) => s > bs || (s == bs && dg < bdg),
