@@ -893,10 +893,16 @@ fn view_of(members: &[Option<Member>], slot: Slot) -> Option<EpisodeView<'_>> {
     })
 }
 
-/// With the hnsw engine a frame keeps its best `KEPT_PER_CAP · m` representatives, not all
-/// of them: at 10^4 episodes all of them would be most of the memory. The labels use the
-/// first `m`; the rest are there so that a deletion rarely leaves a frame short of `m`.
-const KEPT_PER_CAP: usize = 2;
+/// With the hnsw engine a frame keeps its best `m + ⌈m/4⌉` representatives, not all of
+/// them: at 10^4 episodes all of them would be most of the memory. The labels use the first
+/// `m`; the rest are there so that deletions rarely leave a frame short of `m` (it takes
+/// `⌈m/4⌉ + 1` deleted episodes among one frame's kept ones: 7 of its best 30 at m = 24).
+/// Until this version it kept `2m`, a fifth of the raw f16 vectors more at 10^3 episodes
+/// (bench/RESULTS.md); lists loaded from such a checkpoint are cut to this.
+pub(crate) fn kept_cap(m: usize) -> usize {
+    let m = m.max(1);
+    m + m.div_ceil(4)
+}
 
 struct Writer {
     store: Store,
@@ -1198,11 +1204,7 @@ impl Writer {
                 dim: episode.dim,
             }),
         };
-        let cap = ts
-            .index
-            .as_ref()
-            .and(self.opts.params.top_m)
-            .map(|m| KEPT_PER_CAP * m.max(1));
+        let cap = ts.index.as_ref().and(self.opts.params.top_m).map(kept_cap);
         let pairs = {
             let b = EpisodeView {
                 embeddings: EmbRef::F32(&wide),
@@ -1354,7 +1356,7 @@ impl Writer {
                 let built = TaskIndex::build(ip, self.opts.params.tau, self.mp.keep, &live);
                 drop(live);
                 if let Some(m) = self.opts.params.top_m {
-                    let c = KEPT_PER_CAP * m.max(1);
+                    let c = kept_cap(m);
                     for list in ts.kept.iter_mut().flatten() {
                         list.truncate(c);
                     }
