@@ -95,7 +95,9 @@ impl Default for IndexParams {
         IndexParams {
             band_width: 0.2,
             proj_dim: 0,
-            links: 12,
+            // 8 rather than 12: a third fewer links (hnsw_rs holds an `Arc` per link), recall
+            // 0.9739 against 0.9751 at 1,000 episodes (bench/RESULTS.md, session 6).
+            links: 8,
             ef_construction: 48,
             ef_search: 64,
             // At 1,000 episodes 32 nominations per query frame reached a recall of 0.932
@@ -106,7 +108,10 @@ impl Default for IndexParams {
             // 0.06 of recall (bench/RESULTS.md), which the recall target cannot spare.
             // Checkpoint manifests and recorded stats from before the key read as 1.
             match_radius: 1.0,
-            insert_stride: 2,
+            // 3 rather than 2: a third fewer points, and a query's nearest frames then span
+            // more distinct episodes, so recall rose (0.9751 -> 0.9802 at 1,000 episodes;
+            // with links 8 too, 0.9790; bench/RESULTS.md, session 6).
+            insert_stride: 3,
             fit_frames: 8192,
             rebuild_dead_share: 0.25,
         }
