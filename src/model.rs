@@ -90,6 +90,57 @@ impl Episode {
             .f32()
     }
 
+    /// Checks the invariants every validated episode holds (SPEC §2): a valid id, at least
+    /// one frame, `n × D` values with rows of unit norm (to 1e-3, which f16 rows also meet),
+    /// strictly increasing frame indices below `T`, and one `progress_true` per frame. The
+    /// fuzz targets and tests hold every accepted input to it; the message names what fails.
+    pub fn check_invariants(&self) -> Result<(), String> {
+        if !is_valid_id(&self.id) {
+            return Err(format!("accepted id {:?}", self.id));
+        }
+        if self.dim == 0 || self.frame_index.is_empty() {
+            return Err(format!("dim {} with {} frames", self.dim, self.len()));
+        }
+        if self.embeddings.len() != self.len() * self.dim {
+            return Err(format!(
+                "{} values for {} frames of dim {}",
+                self.embeddings.len(),
+                self.len(),
+                self.dim
+            ));
+        }
+        for k in 0..self.len() {
+            let norm = self
+                .frame(k)
+                .iter()
+                .map(|&x| f64::from(x) * f64::from(x))
+                .sum::<f64>()
+                .sqrt();
+            if (norm - 1.0).abs() >= 1e-3 {
+                return Err(format!("row {k} has norm {norm}"));
+            }
+        }
+        if !self.frame_index.windows(2).all(|w| w[0] < w[1]) {
+            return Err("frame_index is not strictly increasing".into());
+        }
+        if self.num_frames <= *self.frame_index.last().unwrap_or(&0) {
+            return Err(format!(
+                "num_frames {} is not past every frame index",
+                self.num_frames
+            ));
+        }
+        if let Some(p) = &self.progress_true {
+            if p.len() != self.len() {
+                return Err(format!(
+                    "{} progress_true values for {} frames",
+                    p.len(),
+                    self.len()
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// The same episode with its embeddings held at `p` (see [`crate::vectors`]).
     pub fn with_precision(mut self, p: Precision) -> Episode {
         if self.embeddings.precision() != p {
@@ -817,6 +868,34 @@ mod tests {
             let e = parse_episode(&text).unwrap_err();
             assert_eq!(e.field.as_deref(), Some("dim"), "{e}");
         }
+    }
+
+    /// A validated episode (f32 or rounded to f16) holds the invariants; each broken one is
+    /// named.
+    #[test]
+    fn invariants_hold_for_validated_episodes_and_name_what_breaks() {
+        let e = parse_episode(
+            r#"{"episode_id":"a","embeddings":[[3,4],[1,0],[0,2]],"frame_index":[0,2,5],"num_frames":6}"#,
+        )
+        .unwrap();
+        assert_eq!(e.check_invariants(), Ok(()));
+        let h = e.clone().with_precision(Precision::F16);
+        assert_eq!(h.check_invariants(), Ok(()));
+        let mut bad = e.clone();
+        bad.embeddings = vec![3.0, 4.0, 1.0, 0.0, 0.0, 1.0].into();
+        assert!(bad.check_invariants().unwrap_err().contains("row 0"));
+        let mut bad = e.clone();
+        bad.frame_index = vec![0, 2, 2];
+        assert!(bad.check_invariants().unwrap_err().contains("strictly"));
+        let mut bad = e.clone();
+        bad.num_frames = 5;
+        assert!(bad.check_invariants().unwrap_err().contains("num_frames"));
+        let mut bad = e;
+        bad.progress_true = Some(vec![0.5]);
+        assert!(bad
+            .check_invariants()
+            .unwrap_err()
+            .contains("progress_true"));
     }
 
     #[test]

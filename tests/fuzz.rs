@@ -16,7 +16,7 @@ use urvc::config::{Config, Overrides};
 use urvc::ingest::decode::{self, ImagePayload};
 use urvc::ingest::mcap::episode_from_mcap_bytes;
 use urvc::ingest::{episode_from_mcap, McapOptions};
-use urvc::model::{is_valid_id, parse_episode, read_jsonl, Episode, EpisodeRecord};
+use urvc::model::{parse_episode, read_jsonl, Episode, EpisodeRecord};
 use urvc::synth::{generate, SynthConfig};
 
 fn cases() -> u32 {
@@ -118,22 +118,8 @@ fn mutated(seeds: usize) -> impl Strategy<Value = (usize, Vec<Mutation>)> {
 
 /// The invariants of a validated episode (SPEC §2).
 fn assert_valid_episode(e: &Episode) {
-    assert!(is_valid_id(&e.id), "accepted id {:?}", e.id);
-    assert!(e.dim >= 1 && !e.frame_index.is_empty());
-    assert_eq!(e.embeddings.len(), e.frame_index.len() * e.dim);
-    for k in 0..e.len() {
-        let norm: f64 = e
-            .frame(k)
-            .iter()
-            .map(|&x| f64::from(x) * f64::from(x))
-            .sum::<f64>()
-            .sqrt();
-        assert!((norm - 1.0).abs() < 1e-3, "row {k} norm {norm}");
-    }
-    assert!(e.frame_index.windows(2).all(|w| w[0] < w[1]));
-    assert!(e.num_frames > *e.frame_index.last().unwrap_or(&0));
-    if let Some(p) = &e.progress_true {
-        assert_eq!(p.len(), e.frame_index.len());
+    if let Err(why) = e.check_invariants() {
+        panic!("accepted an episode that breaks an invariant: {why}");
     }
 }
 
