@@ -537,6 +537,30 @@ fn periodic_checkpoints_bound_what_a_crash_replays() {
     assert_eq!(engine_of(&server), "hnsw");
 }
 
+/// `urvc export --format jsonl` of the data directory under `tmp` (at `version`, or the
+/// latest), read back.
+fn export_jsonl(tmp: &std::path::Path, version: Option<u64>) -> Vec<urvc::model::Labels> {
+    let out = tmp.join(format!("export-{version:?}.jsonl"));
+    let mut cmd = std::process::Command::new(BIN);
+    cmd.args(["export", "--format", "jsonl", "--data-dir"])
+        .arg(tmp.join("data"))
+        .arg("--output")
+        .arg(&out);
+    if let Some(v) = version {
+        cmd.args(["--version", &v.to_string()]);
+    }
+    let st = cmd.output().expect("run urvc export");
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let text = std::fs::read_to_string(&out).expect("export");
+    text.lines()
+        .map(|l| serde_json::from_str(l).expect("labels line"))
+        .collect()
+}
+
 /// An export of a past version of an hnsw task recomputes its labels with the hnsw engine and
 /// the graph settings recorded with its stats: the labels the service published then (not
 /// exact's, which differ, and which at 10^4 episodes would take hours).
@@ -552,24 +576,7 @@ fn exports_of_past_hnsw_versions_recompute_what_was_served() {
         let (s, v) = server.post_one(r);
         assert_eq!(s, 201, "{v}");
     }
-    let out = tmp.path().join("v30.jsonl");
-    let st = std::process::Command::new(BIN)
-        .args(["export", "--format", "jsonl", "--data-dir"])
-        .arg(tmp.path().join("data"))
-        .args(["--version", &v30.to_string(), "--output"])
-        .arg(&out)
-        .output()
-        .expect("run urvc export");
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-    let text = std::fs::read_to_string(&out).expect("export");
-    let exported: Vec<urvc::model::Labels> = text
-        .lines()
-        .map(|l| serde_json::from_str(l).expect("labels line"))
-        .collect();
+    let exported = export_jsonl(tmp.path(), Some(v30));
     assert_eq!(exported.len(), 30);
     let mut differs_from_exact = false;
     let exact = batch_labels(
@@ -629,22 +636,9 @@ fn vectors_held_in_f16_serve_what_batch_computes_at_f16() {
         "f16 moved the labels by {mae} on average (worst {worst})"
     );
 
-    let out = tmp.path().join("f16.jsonl");
-    let st = std::process::Command::new(BIN)
-        .args(["export", "--format", "jsonl", "--data-dir"])
-        .arg(tmp.path().join("data"))
-        .arg("--output")
-        .arg(&out)
-        .output()
-        .expect("run urvc export");
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-    let text = std::fs::read_to_string(&out).expect("export");
-    for (line, s) in text.lines().zip(&served) {
-        let e: urvc::model::Labels = serde_json::from_str(line).expect("labels line");
+    let exported = export_jsonl(tmp.path(), None);
+    assert_eq!(exported.len(), served.len());
+    for (e, s) in exported.iter().zip(&served) {
         assert_eq!(e.episode_id, s.episode_id);
         assert_eq!(e.corrected, s.corrected, "{}", e.episode_id);
     }

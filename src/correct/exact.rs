@@ -665,36 +665,17 @@ mod tests {
             coverage_any: true,
             exact_scores: false,
         };
+        let view = |e, g| EpisodeView {
+            embeddings: e,
+            g,
+            dim,
+        };
+        let (wide_a, wide_b) = (view((&wa).into(), &ga[..]), view((&wb).into(), &gb[..]));
+        let (held_a, held_b) = (view(ha.view(), &ga[..]), view(hb.view(), &gb[..]));
         for kernel in Kernel::available() {
             let mut s = PairScratch::with_kernel(kernel);
-            let wide = match_pair(
-                EpisodeView {
-                    embeddings: (&wa).into(),
-                    g: &ga,
-                    dim,
-                },
-                EpisodeView {
-                    embeddings: (&wb).into(),
-                    g: &gb,
-                    dim,
-                },
-                &mp,
-                &mut s,
-            );
-            let held = match_pair(
-                EpisodeView {
-                    embeddings: ha.view(),
-                    g: &ga,
-                    dim,
-                },
-                EpisodeView {
-                    embeddings: hb.view(),
-                    g: &gb,
-                    dim,
-                },
-                &mp,
-                &mut s,
-            );
+            let wide = match_pair(wide_a, wide_b, &mp, &mut s);
+            let held = match_pair(held_a, held_b, &mp, &mut s);
             assert!(
                 wide.a_in_b.iter().flatten().count() > 0,
                 "some representatives"
@@ -703,36 +684,8 @@ mod tests {
             assert_eq!(held.b_in_a, wide.b_in_a, "{kernel:?}");
             assert_eq!(held.a_best_band, wide.a_best_band);
             assert_eq!(held.b_best_any, wide.b_best_any);
-            let window = match_pair_rows(
-                EpisodeView {
-                    embeddings: ha.view(),
-                    g: &ga,
-                    dim,
-                },
-                EpisodeView {
-                    embeddings: hb.view(),
-                    g: &gb,
-                    dim,
-                },
-                5..20,
-                &mp,
-                &mut s,
-            );
-            let wide_window = match_pair_rows(
-                EpisodeView {
-                    embeddings: (&wa).into(),
-                    g: &ga,
-                    dim,
-                },
-                EpisodeView {
-                    embeddings: (&wb).into(),
-                    g: &gb,
-                    dim,
-                },
-                5..20,
-                &mp,
-                &mut s,
-            );
+            let window = match_pair_rows(held_a, held_b, 5..20, &mp, &mut s);
+            let wide_window = match_pair_rows(wide_a, wide_b, 5..20, &mp, &mut s);
             assert_eq!(window.a_in_b, wide_window.a_in_b);
             assert_eq!(window.b_in_a, wide_window.b_in_a);
         }
