@@ -24,6 +24,9 @@ use service_support::*;
 /// stats' ETag when they do; these tests poll for 304s and compare figures, so they run
 /// without them (tests/service_diagnostics.rs covers them).
 const NO_DIAGNOSTICS: &[(&str, &str)] = &[("URVC_DIAGNOSTICS", "false")];
+
+/// Environment variables of a server start.
+type Env<'a> = &'a [(&'a str, &'a str)];
 use urvc::model::{validate, Episode, EpisodeRecord, Labels};
 use urvc::synth::{generate, SynthConfig};
 
@@ -98,8 +101,20 @@ fn brute_force_representatives(
 #[test]
 fn frame_matches_follow_the_exact_definition_and_explain_the_served_label() {
     let tmp = tempdir();
-    for args in [&[][..], &["--top-m", "3", "--rho", "0.5"][..]] {
-        let server = Server::start(tmp.path(), NO_DIAGNOSTICS, args);
+    // Last, the same store held in f16: the representatives are those of the rounded rows.
+    let f16_env: Env<'_> = &[("URVC_DIAGNOSTICS", "false"), ("URVC_VECTORS", "f16")];
+    let runs: [(Env<'_>, &[&str]); 3] = [
+        (NO_DIAGNOSTICS, &[]),
+        (NO_DIAGNOSTICS, &["--top-m", "3", "--rho", "0.5"]),
+        (f16_env, &[]),
+    ];
+    for (env, args) in runs {
+        let server = Server::start(tmp.path(), env, args);
+        let precision = if env.len() > 1 {
+            urvc::vectors::Precision::F16
+        } else {
+            urvc::vectors::Precision::F32
+        };
         let all = corpus(4);
         if server.list().is_empty() {
             seed(&server, &all);
@@ -111,7 +126,11 @@ fn frame_matches_follow_the_exact_definition_and_explain_the_served_label() {
         };
         let episodes: Vec<Episode> = all
             .iter()
-            .map(|r| validate(r.clone()).expect("valid"))
+            .map(|r| {
+                validate(r.clone())
+                    .expect("valid")
+                    .with_precision(precision)
+            })
             .collect();
         let order = server.list();
         let by_id: HashMap<&str, &Episode> = episodes.iter().map(|e| (e.id.as_str(), e)).collect();

@@ -350,6 +350,8 @@ fn matches_of(snap: &Snapshot, id: &str, k: usize) -> Result<Vec<u8>, ApiError> 
     let p = ts.stats.params;
     let gi = entry.labels.g[k];
     let f = entry.episode.frame(k);
+    // Rows of episodes held in f16 are widened here, one at a time, without allocating.
+    let mut wide = Vec::new();
     let mut reps: Vec<Representative> = Vec::new();
     for other in snap.order.iter() {
         if other.task != info.task || other.episode_id == id {
@@ -364,7 +366,9 @@ fn matches_of(snap: &Snapshot, id: &str, k: usize) -> Result<Vec<u8>, ApiError> 
             if !in_band(gj, gi, p.tau) {
                 continue;
             }
-            let sim = dot_f64(&f, &oe.episode.frame(j));
+            let d = oe.episode.dim;
+            let row = oe.episode.embeddings.view().slice(j * d..(j + 1) * d);
+            let sim = dot_f64(&f, row.f32_in(&mut wide));
             let dg = (gj - gi).abs();
             let better = match best {
                 None => true,
