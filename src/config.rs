@@ -586,6 +586,39 @@ mod tests {
         std::fs::remove_dir_all(&dir).ok();
     }
 
+    /// `engine.vectors` from the file and `URVC_VECTORS`, and a bad value of either named.
+    #[test]
+    fn vectors_come_from_file_and_env_and_bad_values_are_named() {
+        use crate::vectors::Precision;
+        let dir = std::env::temp_dir().join(format!("urvc-config-vec-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("c.toml");
+        assert_eq!(Config::default().engine.vectors, Precision::F32);
+        std::fs::write(&path, "[engine]\nvectors = \"f16\"\n").unwrap();
+        let c = Config::load(Some(&path), |_| None, &Overrides::default()).unwrap();
+        assert_eq!(c.engine.vectors, Precision::F16);
+        let env = |k: &str| (k == "URVC_VECTORS").then(|| "F32".to_string());
+        let c = Config::load(Some(&path), env, &Overrides::default()).unwrap();
+        assert_eq!(
+            c.engine.vectors,
+            Precision::F32,
+            "the environment overrides the file"
+        );
+        let env = |k: &str| (k == "URVC_VECTORS").then(|| "bf16".to_string());
+        let err = Config::load(None, env, &Overrides::default()).unwrap_err();
+        let msg = err.to_string();
+        assert!(
+            msg.contains("URVC_VECTORS") && msg.contains("bf16"),
+            "{msg}"
+        );
+        assert!(msg.contains("\"f32\" or \"f16\""), "{msg}");
+        std::fs::write(&path, "[engine]\nvectors = \"bf16\"\n").unwrap();
+        let err = Config::load(Some(&path), |_| None, &Overrides::default()).unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains("c.toml") && msg.contains("bf16"), "{msg}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
     #[test]
     fn bad_env_value_names_the_variable() {
         let err = Config::load(
