@@ -66,7 +66,15 @@ pub fn parse_variant(text: &str) -> Result<(String, IndexParams, bool), String> 
     let (name, sets) = text
         .split_once(':')
         .ok_or_else(|| format!("{text:?}: expected NAME:key=value,..."))?;
-    let mut fields = serde_json::to_value(IndexParams::default()).map_err(|e| e.to_string())?;
+    let (params, f16) =
+        apply_settings(IndexParams::default(), sets).map_err(|e| format!("{:?}: {e}", name))?;
+    Ok((name.trim().to_string(), params, f16))
+}
+
+/// `base` with the `key=value,...` settings of `sets` applied (`[engine.index]` keys, and
+/// `f16`, returned apart), checked.
+pub fn apply_settings(base: IndexParams, sets: &str) -> Result<(IndexParams, bool), String> {
+    let mut fields = serde_json::to_value(base).map_err(|e| e.to_string())?;
     let mut f16 = false;
     for set in sets.split(',').map(str::trim).filter(|s| !s.is_empty()) {
         let (key, value) = set
@@ -82,12 +90,9 @@ pub fn parse_variant(text: &str) -> Result<(String, IndexParams, bool), String> 
             map.insert(key.trim().to_string(), value);
         }
     }
-    let params: IndexParams =
-        serde_json::from_value(fields).map_err(|e| format!("{name:?}: {e}"))?;
-    params
-        .validate(Params::default().tau)
-        .map_err(|e| format!("{name:?}: {e}"))?;
-    Ok((name.trim().to_string(), params, f16))
+    let params: IndexParams = serde_json::from_value(fields).map_err(|e| e.to_string())?;
+    params.validate(Params::default().tau)?;
+    Ok((params, f16))
 }
 
 /// The settings grid: the default, and one knob at a time around it.
@@ -305,6 +310,20 @@ mod tests {
         let (_, p, f16) = parse_variant("default:").expect("ok");
         assert_eq!(p, IndexParams::default());
         assert!(!f16);
+    }
+
+    /// Settings over another base keep the base's other keys (`bench scale --index` after
+    /// its flags).
+    #[test]
+    fn settings_apply_over_any_base() {
+        let base = IndexParams {
+            episodes_per_query: 40,
+            ..IndexParams::default()
+        };
+        let (p, f16) = apply_settings(base, "links=6").expect("ok");
+        assert_eq!((p.links, p.episodes_per_query, f16), (6, 40, false));
+        let e = apply_settings(base, "query_stride=0").expect_err("zero stride");
+        assert!(e.contains("index.query_stride"), "{e}");
     }
 
     #[test]

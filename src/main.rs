@@ -967,26 +967,15 @@ fn run(cli: Cli) -> Result<()> {
             ec.index.query_stride = query_stride;
             ec.index.match_radius = match_radius;
             if let Some(extra) = index {
-                let mut fields = serde_json::to_value(ec.index)?;
-                let (_, over, f16) = urvc::bench_index::parse_variant(&format!("index:{extra}"))
-                    .map_err(BadInput)?;
+                let (over, f16) = urvc::bench_index::apply_settings(ec.index, &extra)
+                    .map_err(|e| BadInput(format!("--index: {e}")))?;
                 if f16 {
                     return Err(BadInput(
                         "--index: use --vectors f16 to hold vectors in f16".into(),
                     )
                     .into());
                 }
-                // Only the keys given: the flags above keep theirs.
-                let given = serde_json::to_value(over)?;
-                for set in extra.split(',') {
-                    if let Some((k, _)) = set.split_once('=') {
-                        let k = k.trim();
-                        if let (Some(m), Some(v)) = (fields.as_object_mut(), given.get(k)) {
-                            m.insert(k.to_string(), v.clone());
-                        }
-                    }
-                }
-                ec.index = serde_json::from_value(fields)?;
+                ec.index = over;
             }
             let tmp;
             let a_data_dir_was_given = data_dir.is_some();

@@ -429,13 +429,7 @@ pub(super) fn restore(w: &mut Writer, ck: Checkpoint, episodes: Vec<StoredEpisod
         ts.kept = file.kept;
         if let Some(m) = w.opts.params.top_m {
             // Checkpoints written when lists kept 2m: cut to what is kept now.
-            let c = super::kept_cap(m);
-            for list in ts.kept.iter_mut().flatten() {
-                if list.len() > c {
-                    list.truncate(c);
-                    list.shrink_to(c + 1);
-                }
-            }
+            ts.cap_kept(super::kept_cap(m));
         }
         if let Some(ixf) = file.index {
             let members = &ts.members;

@@ -877,6 +877,18 @@ fn episode_of(members: &[Option<Member>], slot: Slot) -> Option<Arc<Episode>> {
 }
 
 impl TaskState {
+    /// Cuts every frame's kept list to `cap` (and its allocation to `cap + 1`, what
+    /// [`insert_kept`] keeps): at the switch to hnsw, and for lists a checkpoint wrote with
+    /// a larger cap.
+    fn cap_kept(&mut self, cap: usize) {
+        for list in self.kept.iter_mut().flatten() {
+            if list.len() > cap {
+                list.truncate(cap);
+                list.shrink_to(cap + 1);
+            }
+        }
+    }
+
     /// Swaps in the band graphs rebuilt in the background since the last write.
     fn poll_rebuilds(&mut self) {
         if let Some(index) = self.index.as_mut() {
@@ -1356,10 +1368,7 @@ impl Writer {
                 let built = TaskIndex::build(ip, self.opts.params.tau, self.mp.keep, &live);
                 drop(live);
                 if let Some(m) = self.opts.params.top_m {
-                    let c = kept_cap(m);
-                    for list in ts.kept.iter_mut().flatten() {
-                        list.truncate(c);
-                    }
+                    ts.cap_kept(kept_cap(m));
                 }
                 tracing::info!(
                     task = %episode_task,
