@@ -28,7 +28,10 @@ use serde::Serialize;
 mod checkpoint;
 
 use crate::correct::advantage::{advantage, positive_labels};
-use crate::correct::exact::{match_pair_rows, EpisodeView, MatchParams, PairMatches, PairScratch};
+use crate::correct::exact::{
+    match_pair_rows_wanted, nomination_margin, score_deferred, EpisodeView, MatchParams,
+    PairMatches, PairScratch, Wanted, NOT_DEFERRED,
+};
 use crate::correct::matches::Slot;
 use crate::correct::metrics::{self, TaskStats};
 use crate::index::{Candidate, IndexParams, TaskIndex, ToIndex};
@@ -1223,19 +1226,46 @@ impl Writer {
                 g,
                 dim: episode.dim,
             };
-            let views: Vec<(EpisodeView<'_>, std::ops::Range<usize>)> = earlier
+            // With capped lists, an earlier frame wants a representative only above the last
+            // entry of its list once the list is full.
+            let floors: Vec<Option<Vec<f64>>> = earlier
                 .iter()
-                .filter_map(|c| Some((ts.members[c.slot as usize].as_ref()?, c.rows.clone())))
-                .map(|(m, rows)| {
+                .map(|c| {
+                    let (c_max, lists) = (cap?, ts.kept.get(c.slot as usize)?);
+                    Some(
+                        lists
+                            .iter()
+                            .map(|l| match l.last() {
+                                Some(last) if l.len() >= c_max => last.sim,
+                                _ => f64::NEG_INFINITY,
+                            })
+                            .collect(),
+                    )
+                })
+                .collect();
+            let views: Vec<Matched<'_>> = earlier
+                .iter()
+                .zip(&floors)
+                .filter_map(|(c, f)| Some((ts.members[c.slot as usize].as_ref()?, c, f)))
+                .map(|(m, c, f)| {
                     let v = EpisodeView {
                         embeddings: m.episode.embeddings.view(),
                         g: &m.g,
                         dim: m.episode.dim,
                     };
-                    (v, rows)
+                    let wanted = Wanted {
+                        a_above: f.as_deref().filter(|f| f.len() == v.len()),
+                        defer_b: cap.is_some(),
+                    };
+                    (v, c.rows.clone(), wanted)
                 })
                 .collect();
-            match_against(&views, b, &self.mp, self.opts.threads, &mut self.scratch)
+            let mut pairs =
+                match_against(&views, b, &self.mp, self.opts.threads, &mut self.scratch);
+            if let (Some(c), Some(s)) = (cap, self.scratch.first_mut()) {
+                score_wanted(&views, b, &mut pairs, c, &self.mp, s);
+            }
+            pairs
         };
         // The new episode's own frames: one representative per earlier episode, gathered in
         // ingest order, then stably sorted by similarity so that ties keep that order.
@@ -1436,8 +1466,64 @@ impl Writer {
 
 /// Matches `b`, on the given frames, against each of `earlier` (as `a`), on up to
 /// `threads` threads.
+/// An earlier episode to match a new one against: its view, the new episode's frames to
+/// match, and the representatives wanted.
+type Matched<'v> = (EpisodeView<'v>, std::ops::Range<usize>, Wanted<'v>);
+
+/// Scores the new episode's deferred representatives ([`Wanted::defer_b`]) that can still be
+/// among its frame's best `cap`, whose list is cut to `cap` after this. For each frame, the
+/// `cap`-th largest lower bound on a representative's exact score that is certain to be kept
+/// is a threshold; a deferred one whose f32 score plus the f32 error bound is below it
+/// ranks strictly below `cap` others, so it would be cut. Only the others are scored in f64.
+fn score_wanted(
+    views: &[Matched<'_>],
+    b: EpisodeView<'_>,
+    pairs: &mut [PairMatches],
+    cap: usize,
+    mp: &MatchParams,
+    scratch: &mut PairScratch,
+) {
+    // Exact scores lie within half the margin of f32 ones: a whole margin is safe.
+    let margin = f64::from(nomination_margin(b.dim));
+    let deferred = |p: &PairMatches, j: usize| {
+        p.b_deferred
+            .get(j)
+            .copied()
+            .filter(|&i| i != NOT_DEFERRED)
+            .map(|i| (i as usize, p.b_best_band[j]))
+    };
+    let mut lows: Vec<f64> = Vec::with_capacity(pairs.len());
+    for j in 0..b.len() {
+        lows.clear();
+        lows.extend(
+            pairs
+                .iter()
+                .filter_map(|p| match (p.b_in_a[j], deferred(p, j)) {
+                    (Some(r), _) => Some(r.sim),
+                    (None, Some((_, m1))) => Some(f64::from(m1) - margin),
+                    (None, None) => None,
+                }),
+        );
+        lows.retain(|&low| low >= mp.keep);
+        let threshold = if lows.len() >= cap && cap > 0 {
+            *lows
+                .select_nth_unstable_by(cap - 1, |x, y| y.total_cmp(x))
+                .1
+        } else {
+            f64::NEG_INFINITY
+        };
+        for (p, (a, _, _)) in pairs.iter_mut().zip(views) {
+            if let Some((i, m1)) = deferred(p, j) {
+                if f64::from(m1) + margin >= threshold {
+                    p.b_in_a[j] = score_deferred(*a, b, (i, j), m1, mp, scratch);
+                }
+            }
+        }
+    }
+}
+
 fn match_against(
-    earlier: &[(EpisodeView<'_>, std::ops::Range<usize>)],
+    earlier: &[Matched<'_>],
     b: EpisodeView<'_>,
     mp: &MatchParams,
     threads: usize,
@@ -1451,7 +1537,7 @@ fn match_against(
         let s = &mut scratch[0];
         return earlier
             .iter()
-            .map(|(a, rows)| match_pair_rows(*a, b, rows.clone(), mp, s))
+            .map(|(a, rows, w)| match_pair_rows_wanted(*a, b, rows.clone(), mp, *w, s))
             .collect();
     }
     // Each worker takes every `threads`-th episode; results are put back in order.
@@ -1466,8 +1552,8 @@ fn match_against(
                     (t..earlier.len())
                         .step_by(threads)
                         .map(|i| {
-                            let (a, rows) = &earlier[i];
-                            (i, match_pair_rows(*a, b, rows.clone(), mp, s))
+                            let (a, rows, w) = &earlier[i];
+                            (i, match_pair_rows_wanted(*a, b, rows.clone(), mp, *w, s))
                         })
                         .collect::<Vec<_>>()
                 })

@@ -74,6 +74,9 @@ pub struct PairMatches {
     /// For each frame of `a`: its best similarity to any frame of `b` (empty unless asked).
     pub a_best_any: Vec<f32>,
     pub b_best_any: Vec<f32>,
+    /// With [`Wanted::defer_b`]: for each frame of `b`, the frame of `a` that is its
+    /// unambiguous representative, left unscored ([`NOT_DEFERRED`] if none); empty otherwise.
+    pub b_deferred: Vec<u32>,
     /// Number of in-band (i, j) pairs, for throughput accounting.
     pub band_pairs: u64,
     /// Number of similarities the GEMMs computed (in-band plus tile overhang).
@@ -261,6 +264,40 @@ pub fn match_pair(
     mp: &MatchParams,
     scratch: &mut PairScratch,
 ) -> PairMatches {
+    match_pair_wanted(a, b, mp, Wanted::default(), scratch)
+}
+
+/// Which of a pair's representatives its caller can use, so that the others are not scored
+/// in f64. The hnsw writer's kept lists are capped: a representative below the last entry of
+/// a full list changes nothing, and a new frame keeps only its best `cap` across all the
+/// pairs of a write. At 10^3 episodes scoring every representative in f64 was 15% of the
+/// write path (perf); with these, only those that can still matter are scored.
+///
+/// Whatever is skipped is skipped only when its f32 score, with the f32 error bound (half the
+/// [`nomination_margin`]), proves it cannot be wanted: what is returned is what
+/// [`match_pair`] returns wherever it is wanted.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Wanted<'w> {
+    /// Per frame of `a`: its representative is wanted only if its exact score exceeds this
+    /// (`-inf`: always). Frames whose f32 best is below it by more than the margin get none.
+    pub a_above: Option<&'w [f64]>,
+    /// Leave `b`'s unambiguous representatives unscored: [`PairMatches::b_deferred`] names
+    /// each one's frame of `a`, for [`score_deferred`] once the caller knows which can matter.
+    /// (Near-ties are still decided here, among their candidates.)
+    pub defer_b: bool,
+}
+
+/// No deferred representative, in [`PairMatches::b_deferred`].
+pub const NOT_DEFERRED: u32 = u32::MAX;
+
+/// [`match_pair`], scoring only the representatives `wanted` can use.
+pub fn match_pair_wanted(
+    a: EpisodeView<'_>,
+    b: EpisodeView<'_>,
+    mp: &MatchParams,
+    wanted: Wanted<'_>,
+    scratch: &mut PairScratch,
+) -> PairMatches {
     let (tau, any) = (mp.tau, mp.coverage_any);
     let (na, nb) = (a.len(), b.len());
     debug_assert_eq!(a.dim, b.dim);
@@ -269,8 +306,16 @@ pub fn match_pair(
         b_in_a: vec![None; nb],
         a_best_band: vec![f32::NEG_INFINITY; na],
         b_best_band: vec![f32::NEG_INFINITY; nb],
+        b_deferred: if wanted.defer_b {
+            vec![NOT_DEFERRED; nb]
+        } else {
+            Vec::new()
+        },
         ..PairMatches::default()
     };
+    if let Some(f) = wanted.a_above {
+        assert_eq!(f.len(), na, "one floor per frame of a");
+    }
     if na == 0 || nb == 0 {
         return out;
     }
@@ -312,7 +357,12 @@ pub fn match_pair(
             let q = row(eb, dim, j);
             out.b_in_a[j] = if p.cols.m2[j] < m1 - decide.margin {
                 let i = p.cols.arg[j] as usize;
-                decide.single(q, row(ea, dim, i), i, m1)
+                if wanted.defer_b {
+                    out.b_deferred[j] = i as u32;
+                    None
+                } else {
+                    decide.single(q, row(ea, dim, i), i, m1)
+                }
             } else {
                 let cut = m1 - decide.margin;
                 let nominees = (s.col_lo[j]..s.col_hi[j]).filter(|&i| sims[i * nbp + j] >= cut);
@@ -323,7 +373,11 @@ pub fn match_pair(
     for i in 0..na {
         let m1 = p.rows.m1[i];
         out.a_best_band[i] = m1;
-        if m1 >= floor {
+        // Exact scores lie within half the margin of f32 ones.
+        let unwanted = wanted
+            .a_above
+            .is_some_and(|f| f64::from(m1) + f64::from(decide.margin) < f[i]);
+        if m1 >= floor && !unwanted {
             let q = row(ea, dim, i);
             out.a_in_b[i] = if p.rows.m2[i] < m1 - decide.margin {
                 let j = p.rows.arg[i] as usize;
@@ -367,39 +421,95 @@ pub fn match_pair_rows(
     mp: &MatchParams,
     scratch: &mut PairScratch,
 ) -> PairMatches {
+    match_pair_rows_wanted(a, b, rows, mp, Wanted::default(), scratch)
+}
+
+/// [`match_pair_rows`], scoring only the representatives `wanted` can use
+/// ([`match_pair_wanted`]; `wanted.a_above` has one floor per frame of the whole `a`).
+pub fn match_pair_rows_wanted(
+    a: EpisodeView<'_>,
+    b: EpisodeView<'_>,
+    rows: std::ops::Range<usize>,
+    mp: &MatchParams,
+    wanted: Wanted<'_>,
+    scratch: &mut PairScratch,
+) -> PairMatches {
     let nb = b.len();
     let (lo, hi) = (rows.start.min(nb), rows.end.min(nb));
     if lo == 0 && hi == nb {
-        return match_pair(a, b, mp, scratch);
+        return match_pair_wanted(a, b, mp, wanted, scratch);
     }
     let window = EpisodeView {
         embeddings: b.embeddings.slice(lo * b.dim..hi * b.dim),
         g: &b.g[lo..hi],
         dim: b.dim,
     };
-    let mut part = match_pair(a, window, mp, scratch);
+    let mut part = match_pair_wanted(a, window, mp, wanted, scratch);
     for r in part.a_in_b.iter_mut().flatten() {
         r.k += lo as u32;
     }
-    let widen = |v: Vec<f32>| -> Vec<f32> {
-        let mut w = vec![f32::NEG_INFINITY; nb];
-        if v.len() == hi - lo {
-            w[lo..hi].copy_from_slice(&v);
+    fn widen<T: Copy>(v: Vec<T>, nb: usize, lo: usize, fill: T) -> Vec<T> {
+        let mut w = vec![fill; nb];
+        if let Some(dst) = w.get_mut(lo..lo + v.len()) {
+            dst.copy_from_slice(&v);
         }
         w
+    }
+    let b_deferred = if wanted.defer_b {
+        widen(std::mem::take(&mut part.b_deferred), nb, lo, NOT_DEFERRED)
+    } else {
+        Vec::new()
     };
-    let mut b_in_a = vec![None; nb];
-    b_in_a[lo..hi].copy_from_slice(&part.b_in_a);
     PairMatches {
-        b_in_a,
-        b_best_band: widen(std::mem::take(&mut part.b_best_band)),
+        b_in_a: widen(std::mem::take(&mut part.b_in_a), nb, lo, None),
+        b_best_band: widen(
+            std::mem::take(&mut part.b_best_band),
+            nb,
+            lo,
+            f32::NEG_INFINITY,
+        ),
         b_best_any: if mp.coverage_any {
-            widen(std::mem::take(&mut part.b_best_any))
+            widen(
+                std::mem::take(&mut part.b_best_any),
+                nb,
+                lo,
+                f32::NEG_INFINITY,
+            )
         } else {
             Vec::new()
         },
+        b_deferred,
         ..part
     }
+}
+
+/// Scores a representative [`match_pair_wanted`] deferred: frame `i` of `a` for frame `j` of
+/// `b`, whose f32 band best was `m1` (`b_best_band[j]`). Gives what [`match_pair`] would have
+/// given frame `j`. Rows held in f16 are widened into `scratch`.
+pub fn score_deferred(
+    a: EpisodeView<'_>,
+    b: EpisodeView<'_>,
+    (i, j): (usize, usize),
+    m1: f32,
+    mp: &MatchParams,
+    scratch: &mut PairScratch,
+) -> Option<Rep> {
+    let dim = a.dim;
+    let decide = Decide {
+        keep: mp.keep,
+        rho: mp.rho,
+        exact_scores: mp.exact_scores,
+        margin: nomination_margin(dim),
+    };
+    let q = b
+        .embeddings
+        .slice(j * dim..(j + 1) * dim)
+        .f32_in(&mut scratch.wide_b);
+    let c = a
+        .embeddings
+        .slice(i * dim..(i + 1) * dim)
+        .f32_in(&mut scratch.wide_a);
+    decide.single(q, c, i, m1)
 }
 
 /// How a frame's representative is scored once its candidates are known.
@@ -733,6 +843,80 @@ mod tests {
             for (i, &g) in ga.iter().enumerate() {
                 let want = naive_rep(a.row(i), g, &cut, mp.tau, mp.keep).map(|r| r.k as usize + lo);
                 proptest::prop_assert_eq!(part.a_in_b[i].map(|r| r.k as usize), want, "a frame {}", i);
+            }
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+
+        /// Scoring only what is wanted changes nothing that is wanted: `a`'s frames get
+        /// [`match_pair`]'s representative whenever its score exceeds their floor (and never
+        /// another one), and each of `b`'s deferred representatives, once scored, is the one
+        /// [`match_pair`] gives. Copied frames make near-ties, which are decided at once.
+        #[test]
+        fn wanted_representatives_are_what_match_pair_gives(
+            seed in 0u64..1 << 40,
+            na in 1usize..24,
+            nb in 1usize..24,
+            from in 0usize..26,
+            len in 0usize..26,
+            floor_seed in 0u64..1 << 20,
+            exact_scores: bool,
+        ) {
+            let dim = 24;
+            let ga: Vec<f64> = (1..=na).map(|k| k as f64 / na as f64).collect();
+            let gb: Vec<f64> = (1..=nb).map(|k| k as f64 / nb as f64).collect();
+            // `a`'s frames 3 and 4 are equal, and `b`'s 0 and 5 copy `a`'s 0 and 4: `b`'s frame
+            // 0 has an unambiguous representative, its frame 5 a tie.
+            let ea = episode(seed, na, dim, &[(3, 4)]);
+            let mut eb = episode(seed ^ 0x5A5A, nb, dim, &[]);
+            for (from, to) in [(0, 0), (4, 5)] {
+                if from < na && to < nb {
+                    eb[to * dim..(to + 1) * dim].copy_from_slice(&ea[from * dim..(from + 1) * dim]);
+                }
+            }
+            let a = EpisodeView { embeddings: (&ea).into(), g: &ga, dim };
+            let b = EpisodeView { embeddings: (&eb).into(), g: &gb, dim };
+            let mp = MatchParams { tau: 0.4, keep: 0.3, rho: 0.3, coverage_any: false, exact_scores };
+            let rows = from..from + len;
+            // Floors spread over the scores seen, some at exactly a representative's score.
+            let mut scratch = PairScratch::default();
+            let whole = match_pair_rows(a, b, rows.clone(), &mp, &mut scratch);
+            let floors: Vec<f64> = (0..na)
+                .map(|i| match (floor_seed >> (i % 20)) & 3 {
+                    0 => f64::NEG_INFINITY,
+                    1 => whole.a_in_b[i].map_or(0.5, |r| r.sim),
+                    2 => 0.2 + 0.1 * (i % 7) as f64,
+                    _ => 2.0,
+                })
+                .collect();
+            let wanted = Wanted { a_above: Some(&floors), defer_b: true };
+            let part = match_pair_rows_wanted(a, b, rows.clone(), &mp, wanted, &mut scratch);
+            proptest::prop_assert_eq!(&part.a_best_band, &whole.a_best_band);
+            proptest::prop_assert_eq!(&part.b_best_band, &whole.b_best_band);
+            for ((&w, &got), &floor) in whole.a_in_b.iter().zip(&part.a_in_b).zip(&floors) {
+                match (w, got) {
+                    (Some(w), got) if w.sim > floor => proptest::prop_assert_eq!(got, Some(w)),
+                    (w, Some(got)) => proptest::prop_assert_eq!(Some(got), w),
+                    _ => {}
+                }
+            }
+            let mut deferred = 0;
+            for j in 0..nb {
+                let got = match part.b_deferred[j] {
+                    NOT_DEFERRED => part.b_in_a[j],
+                    i => {
+                        deferred += 1;
+                        proptest::prop_assert_eq!(part.b_in_a[j], None);
+                        let m1 = part.b_best_band[j];
+                        score_deferred(a, b, (i as usize, j), m1, &mp, &mut scratch)
+                    }
+                };
+                proptest::prop_assert_eq!(got, whole.b_in_a[j], "b frame {}", j);
+            }
+            if rows.contains(&0) && na >= 3 && nb >= 3 {
+                proptest::prop_assert!(deferred > 0, "b's frame 0 is deferred");
             }
         }
     }
