@@ -91,9 +91,13 @@ pub struct PairScratch {
     hi: Vec<usize>,
     col_lo: Vec<usize>,
     col_hi: Vec<usize>,
-    /// `a`'s and `b`'s values widened to f32 when they are held in f16.
+    /// `a`'s values widened to f32 when they are held in f16 and streamed; `b`'s row and
+    /// `a`'s for [`score_deferred`].
     wide_a: Vec<f32>,
     wide_b: Vec<f32>,
+    /// Single rows widened from f16 for f64 scores.
+    row_q: Vec<f32>,
+    row_c: Vec<f32>,
     /// The products' implementation; detected on first use unless set.
     kernel: Option<Kernel>,
 }
@@ -330,14 +334,51 @@ pub fn match_pair_wanted(
         col_hi: &s.col_hi,
     };
     let kernel = *s.kernel.get_or_insert_with(Kernel::detect);
-    let (ea, eb) = (
-        a.embeddings.f32_in(&mut s.wide_a),
-        b.embeddings.f32_in(&mut s.wide_b),
-    );
     let dim = a.dim;
+    // The products stream one operand's rows and copy the other's in strips. The strip
+    // operand may stay in f16 (each strip is widened as it is copied, into L1); the streamed
+    // one must be f32. Stream `b` when only it is held in f32 (the writer's new episode,
+    // which meets every candidate, while each earlier one is read once), else `a`, widened
+    // if need be. Each similarity comes out with the same bits either way (the fused kernels'
+    // lane sums do not depend on which operand is which) and the f64 scores decide anyway.
+    let streamed_b = match (a.embeddings, b.embeddings) {
+        (EmbRef::F16(_), EmbRef::F32(eb)) => Some(eb),
+        _ => None,
+    };
+    let swap = streamed_b.is_some();
     let p = &mut s.products;
-    band_products(kernel, ea, eb, dim, band, any, p);
+    let (wide_a, wide_b): (Option<&[f32]>, Option<&[f32]>) = if let Some(eb) = streamed_b {
+        let band = Band {
+            row_lo: &s.col_lo,
+            row_hi: &s.col_hi,
+            col_lo: &s.lo,
+            col_hi: &s.hi,
+        };
+        band_products(kernel, eb, a.embeddings, dim, band, any, p);
+        (None, Some(eb))
+    } else {
+        let ea = a.embeddings.f32_in(&mut s.wide_a);
+        band_products(kernel, ea, b.embeddings, dim, band, any, p);
+        let eb = match b.embeddings {
+            EmbRef::F32(v) => Some(v),
+            EmbRef::F16(_) => None,
+        };
+        (Some(ea), eb)
+    };
     out.computed_pairs = p.computed;
+    let (a_best, b_best) = if swap {
+        (&p.cols, &p.rows)
+    } else {
+        (&p.rows, &p.cols)
+    };
+    let (sims, nbp) = (&p.sims, p.nbp);
+    let sim = |i: usize, j: usize| {
+        if swap {
+            sims[j * nbp + i]
+        } else {
+            sims[i * nbp + j]
+        }
+    };
 
     let decide = Decide {
         keep: mp.keep,
@@ -346,68 +387,90 @@ pub fn match_pair_wanted(
         margin: nomination_margin(a.dim),
     };
     let floor = (mp.keep as f32) - decide.margin;
-    let (sims, nbp) = (&p.sims, p.nbp);
+    let (row_q, row_c) = (&mut s.row_q, &mut s.row_c);
     // A representative is scored alone when no other candidate comes within the margin of
     // it; otherwise (near-ties, exact ties) every candidate within the margin is re-scored in
     // f64 and SPEC's tie rules decide.
     for j in 0..nb {
-        let m1 = p.cols.m1[j];
+        let m1 = b_best.m1[j];
         out.b_best_band[j] = m1;
         if m1 >= floor {
-            let q = row(eb, dim, j);
-            out.b_in_a[j] = if p.cols.m2[j] < m1 - decide.margin {
-                let i = p.cols.arg[j] as usize;
+            out.b_in_a[j] = if b_best.m2[j] < m1 - decide.margin {
+                let i = b_best.arg[j] as usize;
                 if wanted.defer_b {
                     out.b_deferred[j] = i as u32;
                     None
                 } else {
-                    decide.single(q, row(ea, dim, i), i, m1)
+                    let q = side_row(wide_b, b.embeddings, dim, j, row_q);
+                    let c = side_row(wide_a, a.embeddings, dim, i, row_c);
+                    decide.single(q, c, i, m1)
                 }
             } else {
+                let q = side_row(wide_b, b.embeddings, dim, j, row_q);
                 let cut = m1 - decide.margin;
-                let nominees = (s.col_lo[j]..s.col_hi[j]).filter(|&i| sims[i * nbp + j] >= cut);
-                choose(nominees, |i| (q, row(ea, dim, i), a.g[i] - b.g[j]), mp.keep)
+                let nominees = (s.col_lo[j]..s.col_hi[j]).filter(|&i| sim(i, j) >= cut);
+                choose(
+                    nominees,
+                    |i| {
+                        let c = side_row(wide_a, a.embeddings, dim, i, row_c);
+                        (dot_f64(q, c), a.g[i] - b.g[j])
+                    },
+                    mp.keep,
+                )
             };
         }
     }
     for i in 0..na {
-        let m1 = p.rows.m1[i];
+        let m1 = a_best.m1[i];
         out.a_best_band[i] = m1;
         // Exact scores lie within half the margin of f32 ones.
         let unwanted = wanted
             .a_above
             .is_some_and(|f| f64::from(m1) + f64::from(decide.margin) < f[i]);
         if m1 >= floor && !unwanted {
-            let q = row(ea, dim, i);
-            out.a_in_b[i] = if p.rows.m2[i] < m1 - decide.margin {
-                let j = p.rows.arg[i] as usize;
-                decide.single(q, row(eb, dim, j), j, m1)
+            let q = side_row(wide_a, a.embeddings, dim, i, row_q);
+            out.a_in_b[i] = if a_best.m2[i] < m1 - decide.margin {
+                let j = a_best.arg[i] as usize;
+                let c = side_row(wide_b, b.embeddings, dim, j, row_c);
+                decide.single(q, c, j, m1)
             } else {
                 let cut = m1 - decide.margin;
-                let sims_i = &sims[i * nbp..];
-                let nominees = (s.lo[i]..s.hi[i]).filter(|&j| sims_i[j] >= cut);
-                choose(nominees, |j| (q, row(eb, dim, j), b.g[j] - a.g[i]), mp.keep)
+                let nominees = (s.lo[i]..s.hi[i]).filter(|&j| sim(i, j) >= cut);
+                choose(
+                    nominees,
+                    |j| {
+                        let c = side_row(wide_b, b.embeddings, dim, j, row_c);
+                        (dot_f64(q, c), b.g[j] - a.g[i])
+                    },
+                    mp.keep,
+                )
             };
         }
     }
     if any {
         out.a_best_any = (0..na)
-            .map(|i| {
-                sims[i * nbp..i * nbp + nb]
-                    .iter()
-                    .copied()
-                    .fold(f32::NEG_INFINITY, f32::max)
-            })
+            .map(|i| (0..nb).map(|j| sim(i, j)).fold(f32::NEG_INFINITY, f32::max))
             .collect();
         out.b_best_any = (0..nb)
-            .map(|j| {
-                (0..na)
-                    .map(|i| sims[i * nbp + j])
-                    .fold(f32::NEG_INFINITY, f32::max)
-            })
+            .map(|j| (0..na).map(|i| sim(i, j)).fold(f32::NEG_INFINITY, f32::max))
             .collect();
     }
     out
+}
+
+/// Row `k` of one side of a pair: borrowed where the side is in f32 (`wide`), else widened
+/// from `held` into `buf`.
+fn side_row<'r>(
+    wide: Option<&'r [f32]>,
+    held: EmbRef<'r>,
+    dim: usize,
+    k: usize,
+    buf: &'r mut Vec<f32>,
+) -> &'r [f32] {
+    match wide {
+        Some(v) => row(v, dim, k),
+        None => held.slice(k * dim..(k + 1) * dim).f32_in(buf),
+    }
 }
 
 /// [`match_pair`] with `b` cut to its frames `rows`: the window of `b` whose frames nominated
@@ -545,15 +608,14 @@ fn keep(sim: f64, k: usize, rho: f64) -> Option<Rep> {
 /// Picks the representative among nominated candidates by exact score, then smaller `|Δg|`,
 /// then smaller index (SPEC §2), and keeps it only if its score reaches `rho`.
 #[inline(always)]
-fn choose<'v>(
+fn choose(
     nominees: impl Iterator<Item = usize>,
-    vectors: impl Fn(usize) -> (&'v [f32], &'v [f32], f64),
+    mut score: impl FnMut(usize) -> (f64, f64),
     rho: f64,
 ) -> Option<Rep> {
     let mut best: Option<(f64, f64, usize)> = None;
     for k in nominees {
-        let (q, c, dg) = vectors(k);
-        let s = dot_f64(q, c);
+        let (s, dg) = score(k);
         let dg = dg.abs();
         let better = match best {
             None => true,
@@ -798,6 +860,31 @@ mod tests {
             let wide_window = match_pair_rows(wide_a, wide_b, 5..20, &mp, &mut s);
             assert_eq!(window.a_in_b, wide_window.a_in_b);
             assert_eq!(window.b_in_a, wide_window.b_in_a);
+            // `a` in f16 and `b` in f32 (the writer's case): `b` is streamed and `a` copied
+            // in strips, which gives the same representatives and scores, and with the fused
+            // kernels the same f32 maxima bit for bit.
+            let mixed = match_pair(held_a, wide_b, &mp, &mut s);
+            assert_eq!(mixed.a_in_b, wide.a_in_b, "{kernel:?}");
+            assert_eq!(mixed.b_in_a, wide.b_in_a, "{kernel:?}");
+            let margin = nomination_margin(dim);
+            for (got, want) in [
+                (&mixed.a_best_band, &wide.a_best_band),
+                (&mixed.b_best_band, &wide.b_best_band),
+                (&mixed.a_best_any, &wide.a_best_any),
+                (&mixed.b_best_any, &wide.b_best_any),
+            ] {
+                assert_eq!(got.len(), want.len());
+                if kernel == Kernel::Gemm {
+                    for (g, w) in got.iter().zip(want.iter()) {
+                        assert!((g - w).abs() <= margin, "{g} vs {w}");
+                    }
+                } else {
+                    assert_eq!(got, want, "{kernel:?}");
+                }
+            }
+            let mixed_window = match_pair_rows(held_a, wide_b, 5..20, &mp, &mut s);
+            assert_eq!(mixed_window.a_in_b, wide_window.a_in_b);
+            assert_eq!(mixed_window.b_in_a, wide_window.b_in_a);
         }
     }
 
@@ -863,7 +950,9 @@ mod tests {
             len in 0usize..26,
             floor_seed in 0u64..1 << 20,
             exact_scores: bool,
+            half_a: bool,
         ) {
+            use crate::vectors::{Embeddings, Precision};
             let dim = 24;
             let ga: Vec<f64> = (1..=na).map(|k| k as f64 / na as f64).collect();
             let gb: Vec<f64> = (1..=nb).map(|k| k as f64 / nb as f64).collect();
@@ -876,7 +965,12 @@ mod tests {
                     eb[to * dim..(to + 1) * dim].copy_from_slice(&ea[from * dim..(from + 1) * dim]);
                 }
             }
+            // With `half_a`, `a` is held in f16 (and `b` in f32: the writer's case, where `b` is
+            // streamed); `whole` is computed on the widened values.
+            let held = Embeddings::F32(ea.clone()).into_precision(Precision::F16);
+            let ea = if half_a { held.view().to_f32_vec() } else { ea };
             let a = EpisodeView { embeddings: (&ea).into(), g: &ga, dim };
+            let a_held = if half_a { EpisodeView { embeddings: held.view(), ..a } } else { a };
             let b = EpisodeView { embeddings: (&eb).into(), g: &gb, dim };
             let mp = MatchParams { tau: 0.4, keep: 0.3, rho: 0.3, coverage_any: false, exact_scores };
             let rows = from..from + len;
@@ -892,7 +986,7 @@ mod tests {
                 })
                 .collect();
             let wanted = Wanted { a_above: Some(&floors), defer_b: true };
-            let part = match_pair_rows_wanted(a, b, rows.clone(), &mp, wanted, &mut scratch);
+            let part = match_pair_rows_wanted(a_held, b, rows.clone(), &mp, wanted, &mut scratch);
             proptest::prop_assert_eq!(&part.a_best_band, &whole.a_best_band);
             proptest::prop_assert_eq!(&part.b_best_band, &whole.b_best_band);
             for ((&w, &got), &floor) in whole.a_in_b.iter().zip(&part.a_in_b).zip(&floors) {
@@ -910,7 +1004,7 @@ mod tests {
                         deferred += 1;
                         proptest::prop_assert_eq!(part.b_in_a[j], None);
                         let m1 = part.b_best_band[j];
-                        score_deferred(a, b, (i as usize, j), m1, &mp, &mut scratch)
+                        score_deferred(a_held, b, (i as usize, j), m1, &mp, &mut scratch)
                     }
                 };
                 proptest::prop_assert_eq!(got, whole.b_in_a[j], "b frame {}", j);

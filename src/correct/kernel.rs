@@ -19,6 +19,8 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
+use crate::vectors::EmbRef;
+
 /// Frames of `b` per strip of the AVX-512 kernel.
 pub const NR: usize = 8;
 /// Frames of `a` per tile of the AVX-512 kernel.
@@ -109,6 +111,8 @@ pub struct Products {
     col_hi: Vec<i32>,
     /// The AVX-512 kernel's current strip of `b`, one aligned row of lines per frame.
     strip: Vec<Line>,
+    /// `b` widened to f32 for the GEMM path, when it is held in f16.
+    wide_b: Vec<f32>,
 }
 
 /// Sixteen floats on a cache line of their own.
@@ -130,11 +134,14 @@ pub struct Band<'s> {
 /// Computes the in-band products of `a` (`na × dim`, row-major) and `b` (`nb × dim`) with
 /// `kernel`, and each frame's best two in band. With `full` every product is computed (the
 /// maxima still cover the band only), for the band-free `best_any`.
+///
+/// `b` may be held in f16: the fused kernels widen each strip of it as they copy the strip
+/// to its aligned lines (once per pair, into L1), the GEMM path widens it whole first.
 #[allow(clippy::too_many_arguments)]
 pub fn band_products(
     kernel: Kernel,
     a: &[f32],
-    b: &[f32],
+    b: EmbRef<'_>,
     dim: usize,
     band: Band<'_>,
     full: bool,
@@ -169,7 +176,11 @@ pub fn band_products(
             unsafe { avx2::run(a, b, dim, na, nb, full, out) };
             fold_lanes(out, na);
         }
-        _ => gemm_then_reduce(a, b, dim, band, full, out),
+        _ => {
+            let mut wide = std::mem::take(&mut out.wide_b);
+            gemm_then_reduce(a, b.f32_in(&mut wide), dim, band, full, out);
+            out.wide_b = wide;
+        }
     }
 }
 
@@ -339,12 +350,21 @@ macro_rules! walk_band {
                     out.strip.as_mut_ptr().add(c * lines).cast::<f32>(),
                     stride_b,
                 );
-                dst[..dim].copy_from_slice(&b[(j0 + c) * dim..(j0 + c + 1) * dim]);
+                let frame = (j0 + c) * dim..(j0 + c + 1) * dim;
+                match b {
+                    EmbRef::F32(v) => dst[..dim].copy_from_slice(&v[frame]),
+                    EmbRef::F16(h) => crate::vectors::widen(&h[frame], &mut dst[..dim]),
+                }
             }
-            // The next strip's frames, fetched into L2 a few lines per tile while this strip
-            // computes: `b` is usually not in cache (each pair brings a new one).
-            let mut fetch = (j0 + w) * dim;
-            let fetch_end = (j0 + w + NR).min(nb) * dim;
+            // The next strip's frames, fetched into L2 a line per step, eight steps per tile,
+            // while this strip computes: `b` is usually not in cache (each pair brings a new
+            // one). Offsets in bytes.
+            let (b_bytes, value_bytes) = match b {
+                EmbRef::F32(v) => (v.as_ptr().cast::<u8>(), 4),
+                EmbRef::F16(h) => (h.as_ptr().cast::<u8>(), 2),
+            };
+            let mut fetch = (j0 + w) * dim * value_bytes;
+            let fetch_end = (j0 + w + NR).min(nb) * dim * value_bytes;
             let lo = _mm256_loadu_si256(out.col_lo.as_ptr().add(j0).cast());
             let hi = _mm256_loadu_si256(out.col_hi.as_ptr().add(j0).cast());
             let mut col = Running {
@@ -364,8 +384,8 @@ macro_rules! walk_band {
                 let mut sums = [_mm256_setzero_ps(); MR];
                 for _ in 0..8 {
                     if fetch < fetch_end {
-                        _mm_prefetch::<_MM_HINT_T1>(b.as_ptr().add(fetch).cast());
-                        fetch += 16;
+                        _mm_prefetch::<_MM_HINT_T1>(b_bytes.add(fetch).cast());
+                        fetch += 64;
                     }
                 }
                 $tile(h, w, pa, pb, stride_b, dim, &mut sums);
@@ -447,6 +467,7 @@ mod avx512 {
     //! AVX2 and FMA and reads through raw pointers; callers check both (see each SAFETY note).
 
     use super::{Line, Products, MR, NR};
+    use crate::vectors::EmbRef;
     use std::arch::x86_64::*;
 
     /// Walks the band in strips of `NR` frames of `b` and tiles of up to `MR` frames of `a`.
@@ -459,7 +480,7 @@ mod avx512 {
     #[target_feature(enable = "avx512f,avx2,fma")]
     pub(super) unsafe fn run(
         a: &[f32],
-        b: &[f32],
+        b: EmbRef<'_>,
         dim: usize,
         na: usize,
         nb: usize,
@@ -752,6 +773,7 @@ mod avx2 {
     //! is `unsafe` only because it needs AVX2 and FMA and reads through raw pointers.
 
     use super::{Line, Products, MR, NR};
+    use crate::vectors::EmbRef;
     use std::arch::x86_64::*;
 
     /// As [`super::avx512::run`].
@@ -761,7 +783,7 @@ mod avx2 {
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn run(
         a: &[f32],
-        b: &[f32],
+        b: EmbRef<'_>,
         dim: usize,
         na: usize,
         nb: usize,
