@@ -142,13 +142,124 @@ thread_local! {
 }
 
 /// `DistL2` between two rows, f16 ones widened (exactly) first.
+///
+/// Where hnsw_rs's `DistL2` runs its AVX2 engine, rows held in f16 are widened in registers
+/// by [`fused::l2`], which performs that engine's arithmetic in its order and so gives its
+/// bits (a test holds it to them). Widening both rows into buffers first was 8% of the f16
+/// write path at 800 episodes (perf). Elsewhere they are widened into buffers.
 fn l2(x: EmbRef<'_>, y: EmbRef<'_>) -> f32 {
     match (x, y) {
         (EmbRef::F32(x), EmbRef::F32(y)) => DistL2 {}.eval(x, y),
-        _ => WIDE.with(|w| {
-            let (wx, wy) = &mut *w.borrow_mut();
-            DistL2 {}.eval(x.f32_in(wx), y.f32_in(wy))
-        }),
+        _ => {
+            #[cfg(target_arch = "x86_64")]
+            if fused::runs() && x.len() == y.len() {
+                // SAFETY: `runs` found AVX2, FMA and F16C; the rows have equal lengths.
+                return unsafe {
+                    match (x, y) {
+                        (EmbRef::F16(x), EmbRef::F16(y)) => fused::l2(x, y),
+                        (EmbRef::F32(x), EmbRef::F16(y)) => fused::l2(x, y),
+                        (EmbRef::F16(x), EmbRef::F32(y)) => fused::l2(x, y),
+                        (EmbRef::F32(x), EmbRef::F32(y)) => fused::l2(x, y),
+                    }
+                };
+            }
+            WIDE.with(|w| {
+                let (wx, wy) = &mut *w.borrow_mut();
+                DistL2 {}.eval(x.f32_in(wx), y.f32_in(wy))
+            })
+        }
+    }
+}
+
+/// `DistL2`'s AVX2 engine (simdeez 3, anndists 0.1) on rows that may be held in f16.
+#[cfg(target_arch = "x86_64")]
+mod fused {
+    use half::f16;
+    use std::arch::x86_64::*;
+
+    /// Whether `DistL2` runs its AVX2 engine here (simdeez picks AVX-512 where it finds
+    /// AVX-512F, BW and DQ, AVX2 where it finds AVX2 and FMA) and F16C is there to widen.
+    pub(super) fn runs() -> bool {
+        static RUNS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *RUNS.get_or_init(|| {
+            let avx512 = is_x86_feature_detected!("avx512f")
+                && is_x86_feature_detected!("avx512bw")
+                && is_x86_feature_detected!("avx512dq");
+            !avx512
+                && is_x86_feature_detected!("avx2")
+                && is_x86_feature_detected!("fma")
+                && is_x86_feature_detected!("f16c")
+        })
+    }
+
+    /// A row's values, eight at a time as f32.
+    pub(super) trait Lanes: Copy {
+        fn len(self) -> usize;
+        /// Values `i..i + 8`.
+        ///
+        /// # Safety
+        /// `i + 8 ≤ len`; the CPU has AVX and F16C (the caller is compiled for them).
+        unsafe fn load8(self, i: usize) -> __m256;
+        fn at(self, i: usize) -> f32;
+    }
+
+    impl Lanes for &[f32] {
+        fn len(self) -> usize {
+            <[f32]>::len(self)
+        }
+        #[inline(always)]
+        unsafe fn load8(self, i: usize) -> __m256 {
+            // SAFETY: the caller keeps `i + 8 ≤ len`; the load takes unaligned addresses.
+            unsafe { _mm256_loadu_ps(self.as_ptr().add(i)) }
+        }
+        #[inline(always)]
+        fn at(self, i: usize) -> f32 {
+            self[i]
+        }
+    }
+
+    impl Lanes for &[f16] {
+        fn len(self) -> usize {
+            <[f16]>::len(self)
+        }
+        #[inline(always)]
+        unsafe fn load8(self, i: usize) -> __m256 {
+            // SAFETY: the caller keeps `i + 8 ≤ len`, so the 16-byte load stays inside the
+            // row (`f16` is a `u16`); it takes unaligned addresses.
+            unsafe { _mm256_cvtph_ps(_mm_loadu_si128(self.as_ptr().add(i).cast())) }
+        }
+        #[inline(always)]
+        fn at(self, i: usize) -> f32 {
+            self[i].to_f32()
+        }
+    }
+
+    /// `distance_l2_f32_simdeez` on the Avx2 engine: per lane `acc += (x − y)²` (a multiply
+    /// then an add, never fused), simdeez's `horizontal_add` (two `hadd`s, then the two
+    /// halves' first lanes added), the tail added in scalar order, then the square root.
+    ///
+    /// # Safety
+    /// The CPU has AVX2, FMA and F16C ([`runs`]); `x` and `y` have the same length.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub(super) unsafe fn l2<X: Lanes, Y: Lanes>(x: X, y: Y) -> f32 {
+        let n = x.len().min(y.len());
+        let mut acc = _mm256_setzero_ps();
+        let mut i = 0;
+        while i + 8 <= n {
+            // SAFETY: `i + 8 ≤ n` and both rows hold at least `n` values.
+            let d = unsafe { _mm256_sub_ps(x.load8(i), y.load8(i)) };
+            acc = _mm256_add_ps(acc, _mm256_mul_ps(d, d));
+            i += 8;
+        }
+        let a = _mm256_hadd_ps(acc, acc);
+        let b = _mm256_hadd_ps(a, a);
+        let mut dist = _mm_cvtss_f32(_mm256_extractf128_ps::<0>(b))
+            + _mm_cvtss_f32(_mm256_extractf128_ps::<1>(b));
+        while i < n {
+            dist += (x.at(i) - y.at(i)) * (x.at(i) - y.at(i));
+            i += 1;
+        }
+        dist.sqrt()
     }
 }
 
@@ -243,6 +354,38 @@ mod tests {
 
     /// Rows held in f16 are measured as their widened f32 values, against each other, f32
     /// rows and the query.
+    #[test]
+    fn f16_rows_are_measured_with_dist_l2s_bits() {
+        use crate::vectors::Precision;
+        let mut x = 0x2545_F491_4F6C_DD1Du64;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        };
+        for (trial, dim) in [1, 7, 8, 9, 16, 31, 768, 771]
+            .repeat(40)
+            .into_iter()
+            .enumerate()
+        {
+            // Magnitudes that vary along the row, so products round at every scale.
+            let v: Vec<f32> = (0..2 * dim)
+                .map(|i| next() * (1 << ((i + trial) % 9)) as f32)
+                .collect();
+            let half = Embeddings::F32(v.clone()).into_precision(Precision::F16);
+            let wide = half.view().to_f32_vec();
+            let (hx, hy) = (half.view().slice(0..dim), half.view().slice(dim..2 * dim));
+            let want = DistL2 {}.eval(&wide[..dim], &wide[dim..]);
+            assert_eq!(l2(hx, hy).to_bits(), want.to_bits(), "dim {dim}");
+            assert_eq!(l2(EmbRef::F32(&wide[..dim]), hy).to_bits(), want.to_bits());
+            assert_eq!(l2(hx, EmbRef::F32(&wide[dim..])).to_bits(), want.to_bits());
+            // The query in f32 against a row rounded from other values.
+            let want = DistL2 {}.eval(&v[..dim], &wide[dim..]);
+            assert_eq!(l2(EmbRef::F32(&v[..dim]), hy).to_bits(), want.to_bits());
+        }
+    }
+
     #[test]
     fn f16_rows_are_measured_as_their_widened_values() {
         use crate::vectors::Precision;
