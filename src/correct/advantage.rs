@@ -1,5 +1,7 @@
 //! Horizon advantage with end rescaling, and the top-`q` positive labels (SPEC §2).
 
+use super::metrics::total_key as key;
+
 /// Horizon `H = max(1, round(h · n))` stored frames. `round` is half away from zero.
 pub fn horizon(n: usize, h: f64) -> usize {
     ((h * n as f64).round() as usize).max(1)
@@ -82,12 +84,6 @@ pub fn positive_labels(advantages: &[&[f64]], q: f64) -> Vec<Vec<bool>> {
                 .collect()
         })
         .collect()
-}
-
-/// An integer that orders as `f64::total_cmp` orders `v`.
-fn key(v: f64) -> i64 {
-    let bits = v.to_bits() as i64;
-    bits ^ ((((bits >> 63) as u64) >> 1) as i64)
 }
 
 #[cfg(test)]

@@ -416,22 +416,35 @@ pub fn pearson(x: &[f64], y: &[f64]) -> Option<f64> {
 
 /// Ranks with ties given their average rank (1-based).
 pub fn ranks(x: &[f64]) -> Vec<f64> {
-    let mut idx: Vec<usize> = (0..x.len()).collect();
-    idx.sort_by(|&a, &b| x[a].total_cmp(&x[b]));
+    // Sorted as (key, position) pairs, contiguous, rather than positions through an indirect
+    // comparator: the stats rank up to 10^5 frames three times on every write.
+    let mut idx: Vec<(i64, u32)> = x
+        .iter()
+        .enumerate()
+        .map(|(k, &v)| (total_key(v), k as u32))
+        .collect();
+    idx.sort_unstable();
     let mut r = vec![0.0; x.len()];
     let mut i = 0;
     while i < idx.len() {
+        let first = x[idx[i].1 as usize];
         let mut j = i;
-        while j + 1 < idx.len() && x[idx[j + 1]] == x[idx[i]] {
+        while j + 1 < idx.len() && x[idx[j + 1].1 as usize] == first {
             j += 1;
         }
         let avg = (i + j) as f64 / 2.0 + 1.0;
-        for &k in &idx[i..=j] {
-            r[k] = avg;
+        for &(_, k) in &idx[i..=j] {
+            r[k as usize] = avg;
         }
         i = j + 1;
     }
     r
+}
+
+/// An integer that orders as `f64::total_cmp` orders `v`.
+pub(crate) fn total_key(v: f64) -> i64 {
+    let bits = v.to_bits() as i64;
+    bits ^ ((((bits >> 63) as u64) >> 1) as i64)
 }
 
 /// Spearman rank correlation (Pearson of average ranks).
@@ -557,5 +570,24 @@ mod tests {
         assert!((spearman(&x, &y).unwrap() - 1.0).abs() < 1e-12);
         assert_eq!(ranks(&[5.0, 1.0, 5.0]), vec![2.5, 1.0, 2.5]);
         assert!(pearson(&[1.0, 1.0], &[1.0, 2.0]).is_none());
+    }
+
+    proptest::proptest! {
+        /// Average ranks, by their definition: one plus the number of smaller values plus half
+        /// the number of other equal ones (±0 are equal).
+        #[test]
+        fn ranks_are_average_ranks(picks in proptest::collection::vec(0usize..7, 0..40)) {
+            let pool = [0.5, -0.0, 0.0, -1.0, 2.0, f64::INFINITY, 0.5];
+            let x: Vec<f64> = picks.iter().map(|&p| pool[p]).collect();
+            let want: Vec<f64> = x
+                .iter()
+                .map(|&v| {
+                    let below = x.iter().filter(|&&y| y < v).count();
+                    let equal = x.iter().filter(|&&y| y == v).count();
+                    below as f64 + (equal as f64 + 1.0) / 2.0
+                })
+                .collect();
+            proptest::prop_assert_eq!(ranks(&x), want);
+        }
     }
 }
