@@ -779,3 +779,34 @@ fn an_unusable_data_dir_is_a_clear_startup_error() {
         "{err}"
     );
 }
+
+/// The server turns transparent huge pages off for itself (mimalloc would have its arenas
+/// resident 2 MiB at a time), unless `MIMALLOC_ALLOW_THP` asks for them. Read from the
+/// kernel's own account of the process (`THP_enabled` in /proc/PID/status, Linux ≥ 5.0).
+#[cfg(target_os = "linux")]
+#[test]
+fn the_server_runs_without_transparent_huge_pages_unless_asked() {
+    let thp = |server: &Server| -> Option<String> {
+        let status = std::fs::read_to_string(format!("/proc/{}/status", server.child.id())).ok()?;
+        status
+            .lines()
+            .find_map(|l| l.strip_prefix("THP_enabled:"))
+            .map(|v| v.trim().to_string())
+    };
+    let own = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    if !own.contains("THP_enabled:") {
+        eprintln!("skipped: this kernel does not report THP_enabled");
+        return;
+    }
+    let dir = tempdir();
+    let plain = Server::start(dir.path(), &[], &[]);
+    assert_eq!(thp(&plain).as_deref(), Some("0"), "THP off by default");
+    drop(plain);
+    let dir = tempdir();
+    let asked = Server::start(dir.path(), &[("MIMALLOC_ALLOW_THP", "1")], &[]);
+    assert_eq!(
+        thp(&asked).as_deref(),
+        Some("1"),
+        "MIMALLOC_ALLOW_THP keeps them"
+    );
+}
