@@ -56,4 +56,6 @@ pub mod ingest;
 pub mod model;
 pub mod store;
 pub mod synth;
+#[cfg(test)]
+mod testutil;
 pub mod vectors;

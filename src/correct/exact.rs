@@ -665,13 +665,7 @@ mod tests {
     /// Random unit vectors from a seed (xorshift), with some rows copied onto others so that
     /// exact ties occur.
     fn episode(seed: u64, n: usize, dim: usize, copies: &[(usize, usize)]) -> Vec<f32> {
-        let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let mut next = || {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            (x >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-        };
+        let mut next = crate::testutil::uniform_f32(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
         // A shared direction makes similarities high and close, as real frames' are.
         let shared: Vec<f32> = (0..dim).map(|_| next()).collect();
         let mut e: Vec<f32> = (0..n * dim)
@@ -1019,13 +1013,7 @@ mod tests {
     /// included), where the CPU runs them.
     #[test]
     fn dot_f64_gives_the_portable_bits() {
-        let mut x = 0x9E37_79B9_7F4A_7C15u64;
-        let mut next = || {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            (x >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-        };
+        let mut next = crate::testutil::uniform_f32(0x9E37_79B9_7F4A_7C15);
         for len in [0, 1, 7, 8, 9, 63, 64, 65, 767, 768, 1031] {
             let a: Vec<f32> = (0..len).map(|_| next()).collect();
             let b: Vec<f32> = (0..len).map(|_| next()).collect();

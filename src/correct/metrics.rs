@@ -482,13 +482,8 @@ mod tests {
     /// Stats summed per episode equal the all-frame formulas of SPEC §3 computed directly.
     #[test]
     fn per_episode_sums_give_the_all_frame_metrics() {
-        let mut x = 0x2545_F491_4F6C_DD1Du64;
-        let mut next = || {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            (x >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut bits = crate::testutil::xorshift(0x2545_F491_4F6C_DD1D);
+        let mut next = || (bits() >> 11) as f64 / (1u64 << 53) as f64;
         let lens = [1usize, 2, 7, 30];
         let data: Vec<[Vec<f64>; 5]> = lens
             .iter()

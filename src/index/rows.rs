@@ -352,18 +352,12 @@ mod tests {
         assert_eq!(d.eval(&[key(3, 0)], &[key(3, 2)]), f32::MAX);
     }
 
-    /// Rows held in f16 are measured as their widened f32 values, against each other, f32
-    /// rows and the query.
+    /// The distance on rows held in f16 (whichever way it widens them) gives the bits of
+    /// `DistL2` on their widened values, with f32 rows and the query too.
     #[test]
     fn f16_rows_are_measured_with_dist_l2s_bits() {
         use crate::vectors::Precision;
-        let mut x = 0x2545_F491_4F6C_DD1Du64;
-        let mut next = || {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            (x >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-        };
+        let mut next = crate::testutil::uniform_f32(0x2545_F491_4F6C_DD1D);
         for (trial, dim) in [1, 7, 8, 9, 16, 31, 768, 771]
             .repeat(40)
             .into_iter()
@@ -386,6 +380,8 @@ mod tests {
         }
     }
 
+    /// Rows held in f16 are measured as their widened f32 values, against each other, f32
+    /// rows and the query.
     #[test]
     fn f16_rows_are_measured_as_their_widened_values() {
         use crate::vectors::Precision;
