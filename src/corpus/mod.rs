@@ -1464,8 +1464,6 @@ impl Writer {
     }
 }
 
-/// Matches `b`, on the given frames, against each of `earlier` (as `a`), on up to
-/// `threads` threads.
 /// An earlier episode to match a new one against: its view, the new episode's frames to
 /// match, and the representatives wanted.
 type Matched<'v> = (EpisodeView<'v>, std::ops::Range<usize>, Wanted<'v>);
@@ -1522,6 +1520,8 @@ fn score_wanted(
     }
 }
 
+/// Matches `b`, on the given frames, against each of `earlier` (as `a`), on up to
+/// `threads` threads.
 fn match_against(
     earlier: &[Matched<'_>],
     b: EpisodeView<'_>,

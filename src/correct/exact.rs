@@ -274,7 +274,7 @@ pub fn match_pair(
 /// Which of a pair's representatives its caller can use, so that the others are not scored
 /// in f64. The hnsw writer's kept lists are capped: a representative below the last entry of
 /// a full list changes nothing, and a new frame keeps only its best `cap` across all the
-/// pairs of a write. At 10^3 episodes scoring every representative in f64 was 15% of the
+/// pairs of a write. At 800 episodes scoring every representative in f64 was 15% of the
 /// write path (perf); with these, only those that can still matter are scored.
 ///
 /// Whatever is skipped is skipped only when its f32 score, with the f32 error bound (half the
