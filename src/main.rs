@@ -509,23 +509,6 @@ impl std::fmt::Display for BadInput {
 
 impl std::error::Error for BadInput {}
 
-/// Turns transparent huge pages off for this process, unless `MIMALLOC_ALLOW_THP` says
-/// otherwise. mimalloc 3 asks for them on its arenas, and a 2 MiB page is resident as soon as
-/// one byte of it is touched: `urvc bench scale --episodes 1000 --vectors f16` peaked at
-/// 512 MiB with them and 480 MiB without, in the same time (bench/RESULTS.md, session 7).
-fn no_huge_pages() {
-    #[cfg(target_os = "linux")]
-    if std::env::var_os("MIMALLOC_ALLOW_THP").is_none() {
-        // SAFETY: PR_SET_THP_DISABLE takes plain integers and reads no memory of ours; it
-        // only sets a flag on this process's address space (Linux ≥ 3.15; older kernels
-        // return EINVAL, which changes nothing).
-        let rc = unsafe { libc::prctl(libc::PR_SET_THP_DISABLE, 1, 0, 0, 0) };
-        if rc != 0 {
-            tracing::debug!("transparent huge pages left as they are: prctl returned {rc}");
-        }
-    }
-}
-
 fn main() -> ExitCode {
     // Colours only on a terminal: a log redirected to a file (systemd, docker, a rig's
     // supervisor) stays plain text that grep finds `key=value` in.
@@ -538,7 +521,6 @@ fn main() -> ExitCode {
             }),
         )
         .init();
-    no_huge_pages();
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
