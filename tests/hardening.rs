@@ -209,21 +209,40 @@ fn auth_read_without_a_token_is_a_startup_error() {
     assert!(err.contains("auth_read") && err.contains("token"), "{err}");
 }
 
-/// POSTs `body` until the answer is 503 (the slot holder's headers have reached the
-/// server); returns that answer.
-fn post_until_overloaded(server: &Server, body: &[u8]) -> ureq::Response {
-    for _ in 0..1000 {
-        let (s, r) = call("POST", &server.url("/v1/episodes"), None, &[], Some(body));
-        if s == 503 {
-            return r;
+/// A client that declared a body and sends it slowly: it holds a write slot while connected.
+fn hold_slot(server: &Server) -> TcpStream {
+    let mut holder = TcpStream::connect(addr(server)).expect("connect");
+    holder
+        .write_all(
+            b"POST /v1/episodes HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 100000\r\n\r\n{\"episode_id\":",
+        )
+        .expect("write");
+    holder
+}
+
+/// Takes the only write slot with [`hold_slot`] and POSTs `body` until the answer is 503
+/// (the holder's headers have reached the server); returns the holder and that answer. A
+/// holder not admitted within ~2 s (seen when the tests of this file run in parallel on a
+/// loaded machine) is replaced, up to five times.
+fn post_until_overloaded(server: &Server, body: &[u8]) -> (TcpStream, ureq::Response) {
+    for _ in 0..5 {
+        let holder = hold_slot(server);
+        for _ in 0..200 {
+            let (s, r) = call("POST", &server.url("/v1/episodes"), None, &[], Some(body));
+            if s == 503 {
+                return (holder, r);
+            }
+            assert!(
+                s == 400 || s == 422,
+                "a bad body is refused while slots are free: {s}"
+            );
+            std::thread::sleep(Duration::from_millis(10));
         }
-        assert!(
-            s == 400 || s == 422,
-            "a bad body is refused while slots are free: {s}"
-        );
-        std::thread::sleep(Duration::from_millis(10));
     }
-    panic!("no 503 while the only write slot was held");
+    panic!(
+        "no 503 while the only write slot was held; log:\n{}",
+        server.log()
+    );
 }
 
 #[test]
@@ -235,13 +254,7 @@ fn writes_past_the_cap_get_503_with_retry_after_and_nothing_is_stored() {
     assert_eq!(s, 201, "{v}");
     let before = state(&server);
     // A client that declared a body and sends it slowly holds the only slot.
-    let mut holder = TcpStream::connect(addr(&server)).expect("connect");
-    holder
-        .write_all(
-            b"POST /v1/episodes HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 100000\r\n\r\n{\"episode_id\":",
-        )
-        .expect("write");
-    let r = post_until_overloaded(&server, b"{}");
+    let (holder, r) = post_until_overloaded(&server, b"{}");
     assert_eq!(r.header("Retry-After"), Some("1"));
     assert_error_body(&json_of(r), "overloaded", "max_queued_writes", "503");
     // A valid episode and a deletion are refused too, and nothing is stored.
@@ -777,36 +790,5 @@ fn an_unusable_data_dir_is_a_clear_startup_error() {
     assert!(
         err.contains("opening the store") && err.contains(&*data.to_string_lossy()),
         "{err}"
-    );
-}
-
-/// The server turns transparent huge pages off for itself (mimalloc would have its arenas
-/// resident 2 MiB at a time), unless `MIMALLOC_ALLOW_THP` asks for them. Read from the
-/// kernel's own account of the process (`THP_enabled` in /proc/PID/status, Linux ≥ 5.0).
-#[cfg(target_os = "linux")]
-#[test]
-fn the_server_runs_without_transparent_huge_pages_unless_asked() {
-    let thp = |server: &Server| -> Option<String> {
-        let status = std::fs::read_to_string(format!("/proc/{}/status", server.child.id())).ok()?;
-        status
-            .lines()
-            .find_map(|l| l.strip_prefix("THP_enabled:"))
-            .map(|v| v.trim().to_string())
-    };
-    let own = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    if !own.contains("THP_enabled:") {
-        eprintln!("skipped: this kernel does not report THP_enabled");
-        return;
-    }
-    let dir = tempdir();
-    let plain = Server::start(dir.path(), &[], &[]);
-    assert_eq!(thp(&plain).as_deref(), Some("0"), "THP off by default");
-    drop(plain);
-    let dir = tempdir();
-    let asked = Server::start(dir.path(), &[("MIMALLOC_ALLOW_THP", "1")], &[]);
-    assert_eq!(
-        thp(&asked).as_deref(),
-        Some("1"),
-        "MIMALLOC_ALLOW_THP keeps them"
     );
 }

@@ -23,11 +23,23 @@ pub struct Server {
     pub token: Option<String>,
 }
 
+/// A free loopback port that no other server of this test process was given. The kernel can
+/// hand a port it just released to the next `bind(0)`, and the tests of one file start their
+/// servers on parallel threads: two could be told the same port, and the one that fails to
+/// bind would leave its test talking to the other's server.
 fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("a free loopback port")
+    static GIVEN: std::sync::Mutex<Vec<u16>> = std::sync::Mutex::new(Vec::new());
+    let mut given = GIVEN.lock().unwrap_or_else(|p| p.into_inner());
+    loop {
+        let port = TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .map(|a| a.port())
+            .expect("a free loopback port");
+        if !given.contains(&port) {
+            given.push(port);
+            return port;
+        }
+    }
 }
 
 impl Server {
@@ -81,7 +93,14 @@ impl Server {
             token,
         };
         let t0 = Instant::now();
+        let mut server = server;
         loop {
+            if let Ok(Some(status)) = server.child.try_wait() {
+                panic!(
+                    "urvc serve exited ({status}) before answering; log:\n{}",
+                    std::fs::read_to_string(dir.join("server.log")).unwrap_or_default()
+                );
+            }
             if let Ok(r) = agent().get(&format!("{}/healthz", server.base)).call() {
                 if r.status() == 200 {
                     return server;
