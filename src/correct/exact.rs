@@ -380,12 +380,7 @@ pub fn match_pair_wanted(
         }
     };
 
-    let decide = Decide {
-        keep: mp.keep,
-        rho: mp.rho,
-        exact_scores: mp.exact_scores,
-        margin: nomination_margin(a.dim),
-    };
+    let decide = Decide::new(mp, a.dim);
     let floor = (mp.keep as f32) - decide.margin;
     let (row_q, row_c) = (&mut s.row_q, &mut s.row_c);
     // A representative is scored alone when no other candidate comes within the margin of
@@ -558,12 +553,7 @@ pub fn score_deferred(
     scratch: &mut PairScratch,
 ) -> Option<Rep> {
     let dim = a.dim;
-    let decide = Decide {
-        keep: mp.keep,
-        rho: mp.rho,
-        exact_scores: mp.exact_scores,
-        margin: nomination_margin(dim),
-    };
+    let decide = Decide::new(mp, dim);
     let q = b
         .embeddings
         .slice(j * dim..(j + 1) * dim)
@@ -584,6 +574,16 @@ struct Decide {
 }
 
 impl Decide {
+    /// The decisions `mp` calls for, on `dim`-dimensional rows.
+    fn new(mp: &MatchParams, dim: usize) -> Self {
+        Decide {
+            keep: mp.keep,
+            rho: mp.rho,
+            exact_scores: mp.exact_scores,
+            margin: nomination_margin(dim),
+        }
+    }
+
     /// Scores the unambiguous representative `k` (no other candidate within the margin).
     /// Its f32 score decides the keep and `ρ` thresholds exactly unless it lies within the
     /// margin of one of them; with a cap the f64 score is always taken, because the cap
