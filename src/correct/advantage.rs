@@ -47,31 +47,90 @@ pub fn positive_count(n: usize, q: f64) -> usize {
 /// ingest order. All frames are ordered by advantage descending (ties: earlier episode, then
 /// smaller frame), and the first `ceil(q · N)` are positive.
 pub fn positive_labels(advantages: &[&[f64]], q: f64) -> Vec<Vec<bool>> {
+    positive_labels_near(advantages, q, &mut None)
+}
+
+/// Keys around the last selected threshold, for the next selection of a task that changes a
+/// little between writes: see [`positive_labels_near`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Bracket {
+    lo: i64,
+    hi: i64,
+}
+
+/// Frames kept on each side of the threshold in a [`Bracket`]. A write moves the threshold
+/// by at most as many ranks as it adds or changes frames near it; 4,096 on each side cover
+/// the writes of a 10^4-episode task (bench/RESULTS.md), and a write that moves it further
+/// costs one full selection.
+const BRACKET_SIDE: usize = 4096;
+
+/// [`positive_labels`], starting from `bracket`, the keys around the previous selection's
+/// threshold, and leaving there the bracket of this one.
+///
+/// The threshold is the `count`-th largest key. With a bracket `[lo, hi]`, one pass counts
+/// the keys above `hi` (`A`) and gathers those inside; if `A < count ≤ A + inside`, the
+/// threshold is among the gathered keys (every key outside is above all of them or below
+/// all of them), and is selected there. Otherwise, or with no bracket, it is selected among
+/// all keys. The labels are the same either way: the bracket only says where to look.
+pub fn positive_labels_near(
+    advantages: &[&[f64]],
+    q: f64,
+    bracket: &mut Option<Bracket>,
+) -> Vec<Vec<bool>> {
+    select_near(advantages, q, bracket, BRACKET_SIDE).0
+}
+
+/// [`positive_labels_near`] with `side` keys on each side of a bracket; also says whether
+/// the threshold was found inside the bracket it was given.
+fn select_near(
+    advantages: &[&[f64]],
+    q: f64,
+    bracket: &mut Option<Bracket>,
+    side: usize,
+) -> (Vec<Vec<bool>>, bool) {
     let n: usize = advantages.iter().map(|r| r.len()).sum();
     let count = positive_count(n, q);
     if count == 0 || count >= n {
-        return advantages
+        *bracket = None;
+        let all = advantages
             .iter()
             .map(|r| vec![count > 0; r.len()])
             .collect();
+        return (all, false);
     }
+    let keys = || advantages.iter().flat_map(|r| r.iter().map(|&v| key(v)));
+    let near = bracket.and_then(|b| {
+        let mut above = 0usize;
+        let mut inside: Vec<i64> = Vec::with_capacity(4 * side);
+        for k in keys() {
+            if k > b.hi {
+                above += 1;
+            } else if k >= b.lo {
+                inside.push(k);
+            }
+        }
+        (above < count && count <= above + inside.len()).then(|| {
+            // The (count − above)-th largest of the gathered keys.
+            let at = inside.len() - (count - above);
+            let kth = *inside.select_nth_unstable(at).1;
+            (kth, bracket_at(&mut inside, at, side))
+        })
+    });
+    let hit = near.is_some();
     // The `count`-th largest advantage (in `f64::total_cmp`'s order), selected in O(N) on
     // plain integer keys: every frame above it is positive, and of the frames equal to it
     // the first ones in (episode, frame) order, up to `count`. At 10^4 episodes selecting
     // on (value, episode, frame) triples took 10–30 ms of every write.
-    let mut keys: Vec<i64> = advantages
-        .iter()
-        .flat_map(|r| r.iter().map(|&v| key(v)))
-        .collect();
-    let kth = *keys.select_nth_unstable(n - count).1;
-    drop(keys);
-    let above = advantages
-        .iter()
-        .flat_map(|r| r.iter())
-        .filter(|&&v| key(v) > kth)
-        .count();
+    let (kth, next) = near.unwrap_or_else(|| {
+        let mut all: Vec<i64> = keys().collect();
+        let at = n - count;
+        let kth = *all.select_nth_unstable(at).1;
+        (kth, bracket_at(&mut all, at, side))
+    });
+    *bracket = next;
+    let above = keys().filter(|&k| k > kth).count();
     let mut ties = count - above;
-    advantages
+    let labels = advantages
         .iter()
         .map(|r| {
             r.iter()
@@ -83,7 +142,21 @@ pub fn positive_labels(advantages: &[&[f64]], q: f64) -> Vec<Vec<bool>> {
                 })
                 .collect()
         })
-        .collect()
+        .collect();
+    (labels, hit)
+}
+
+/// The bracket of `side` keys on each side of `keys[at]`, once `keys` is partitioned around
+/// `at` (as `select_nth_unstable` leaves it); none where a side is shorter, for the next
+/// selection then starts from all keys.
+fn bracket_at(keys: &mut [i64], at: usize, side: usize) -> Option<Bracket> {
+    if side == 0 || at < side || keys.len() - at <= side {
+        return None;
+    }
+    let (below, rest) = keys.split_at_mut(at);
+    let lo = *below.select_nth_unstable(at - side).1;
+    let hi = *rest.select_nth_unstable(side).1;
+    Some(Bracket { lo, hi })
 }
 
 #[cfg(test)]
@@ -135,6 +208,40 @@ mod tests {
                 .collect();
             let refs: Vec<&[f64]> = eps.iter().map(|e| &e[..]).collect();
             proptest::prop_assert_eq!(positive_labels(&refs, q), positive_by_sort(&refs, q));
+        }
+
+        /// A task changing write by write (episodes added, some advantages moved, ties and
+        /// ±0 among them), selected each time from the previous write's bracket: the labels
+        /// are the sorted definition's, and the bracket is used.
+        #[test]
+        fn positives_near_the_last_threshold_are_the_same(
+            seed in 1u64..u64::MAX,
+            side in 1usize..6,
+            q in 0.05f64..0.95,
+        ) {
+            let mut rng = crate::testutil::xorshift(seed);
+            let mut draw = |scale: u64| (rng() % scale) as usize;
+            let pool = [0.25, -0.0, 0.0, 0.5, -0.125, 0.125, 1.0, -1.0];
+            let mut eps: Vec<Vec<f64>> = Vec::new();
+            let (mut bracket, mut hits) = (None, 0);
+            for _ in 0..40 {
+                let len = draw(9);
+                let fresh: Vec<f64> = (0..len)
+                    .map(|_| if draw(2) == 0 { pool[draw(8)] } else { draw(1000) as f64 / 997.0 })
+                    .collect();
+                eps.push(fresh);
+                for _ in 0..draw(4) {
+                    let e = draw(eps.len() as u64);
+                    if let Some(v) = eps[e].iter_mut().next() {
+                        *v = pool[draw(8)];
+                    }
+                }
+                let refs: Vec<&[f64]> = eps.iter().map(|e| &e[..]).collect();
+                let (got, hit) = select_near(&refs, q, &mut bracket, side);
+                hits += usize::from(hit);
+                proptest::prop_assert_eq!(got, positive_by_sort(&refs, q));
+            }
+            proptest::prop_assert!(hits > 0, "the bracket was never used");
         }
     }
 
