@@ -27,7 +27,7 @@ use serde::Serialize;
 
 mod checkpoint;
 
-use crate::correct::advantage::{advantage, positive_labels};
+use crate::correct::advantage::{advantage, positive_labels_near, Bracket};
 use crate::correct::exact::{
     match_pair_rows_wanted, nomination_margin, score_deferred, EpisodeView, MatchParams,
     PairMatches, PairScratch, Wanted, NOT_DEFERRED,
@@ -836,6 +836,10 @@ struct TaskState {
     /// The band graphs, once the task has switched to the hnsw engine (it never switches
     /// back: the graphs are kept up to date through deletions).
     index: Option<TaskIndex>,
+    /// Where the last positive threshold was, for the next write's selection to start there.
+    positive_bracket: Option<Bracket>,
+    /// The ground truth's ranks over the episodes the stats last sampled.
+    truth_ranks: Option<metrics::TruthRanks>,
 }
 
 impl TaskState {
@@ -1705,7 +1709,7 @@ fn relabel(
         .filter_map(|&s| ts.members[s as usize].as_ref())
         .collect();
     let advs: Vec<&[f64]> = members.iter().map(|m| &m.advantage[..]).collect();
-    let positive = positive_labels(&advs, params.positive_frac);
+    let positive = positive_labels_near(&advs, params.positive_frac, &mut ts.positive_bracket);
     let t_positive = t0.elapsed();
     let labels: Vec<Labels> = members
         .iter()
@@ -1733,12 +1737,14 @@ fn relabel(
     // Ranking every frame on every write is O(N log N): past the limit, an even sample of
     // the episodes (the same ones from one write to the next while the task grows slowly).
     let step = truth_frames.div_ceil(GROUND_TRUTH_RANK_FRAMES).max(1);
-    let sampled: Vec<metrics::EpisodeView<'_>> = with_truth
-        .iter()
-        .step_by(step)
-        .map(|m| m.metrics_view())
-        .collect();
-    let spearmans = metrics::global_spearmans(&sampled.iter().collect::<Vec<_>>());
+    let sampled: Vec<&Member> = with_truth.iter().copied().step_by(step).collect();
+    let ids: Vec<u64> = sampled.iter().map(|m| m.seq).collect();
+    let views: Vec<metrics::EpisodeView<'_>> = sampled.iter().map(|m| m.metrics_view()).collect();
+    let spearmans = metrics::global_spearmans_with(
+        &views.iter().collect::<Vec<_>>(),
+        &ids,
+        &mut ts.truth_ranks,
+    );
     let mut stats = metrics::aggregate(task, &sums, &spearmans, params, version);
     let t_stats = t0.elapsed();
     stats.engine = Some(if ts.index.is_some() { "hnsw" } else { "exact" }.to_string());

@@ -292,23 +292,63 @@ pub struct Spearmans {
 
 /// [`Spearmans`] over `episodes`' frames (three sorts of all of them).
 pub fn global_spearmans(episodes: &[&EpisodeView<'_>]) -> Spearmans {
-    let (mut p_all, mut c_all, mut g_all) = (Vec::new(), Vec::new(), Vec::new());
-    for e in episodes {
-        if let Some(p) = e.progress_true {
-            p_all.extend_from_slice(p);
-            c_all.extend_from_slice(e.corrected);
-            g_all.extend_from_slice(e.g);
-        }
-    }
-    if p_all.is_empty() {
+    global_spearmans_with(episodes, &[], &mut None)
+}
+
+/// What [`global_spearmans_with`] keeps between calls: the ranks of the ground truth and
+/// the Spearman of `g`, which depend only on which episodes were ranked (their `g` and
+/// `progress_true` never change).
+#[derive(Debug, Default)]
+pub struct TruthRanks {
+    ids: Vec<u64>,
+    ranks: Vec<f64>,
+    time: Option<f64>,
+}
+
+/// [`global_spearmans`], for episodes named by `ids` (one per episode, unique; empty: no
+/// reuse). When `ids` are those of the last call, the ground truth's ranks and the time
+/// Spearman are taken from `cache` and only `ĝ` is ranked (one sort instead of three).
+pub fn global_spearmans_with(
+    episodes: &[&EpisodeView<'_>],
+    ids: &[u64],
+    cache: &mut Option<TruthRanks>,
+) -> Spearmans {
+    let with_truth = || episodes.iter().filter(|e| e.progress_true.is_some());
+    let c_all: Vec<f64> = with_truth()
+        .flat_map(|e| e.corrected.iter().copied())
+        .collect();
+    if c_all.is_empty() {
         return Spearmans::default();
     }
-    let rp = ranks(&p_all);
-    Spearmans {
-        corrected: pearson(&ranks(&c_all), &rp),
-        time: pearson(&ranks(&g_all), &rp),
-        frames: p_all.len(),
+    let reuse = !ids.is_empty()
+        && cache
+            .as_ref()
+            .is_some_and(|c| c.ids == ids && c.ranks.len() == c_all.len());
+    if !reuse {
+        let p_all: Vec<f64> = with_truth()
+            .flat_map(|e| e.progress_true.into_iter().flatten().copied())
+            .collect();
+        let g_all: Vec<f64> = with_truth().flat_map(|e| e.g.iter().copied()).collect();
+        let rp = ranks(&p_all);
+        let time = pearson(&ranks(&g_all), &rp);
+        *cache = Some(TruthRanks {
+            ids: ids.to_vec(),
+            ranks: rp,
+            time,
+        });
     }
+    let Some(c) = cache.as_ref() else {
+        return Spearmans::default();
+    };
+    let out = Spearmans {
+        corrected: pearson(&ranks(&c_all), &c.ranks),
+        time: c.time,
+        frames: c_all.len(),
+    };
+    if ids.is_empty() {
+        *cache = None;
+    }
+    out
 }
 
 /// A task's stats from its episodes' sums (in ingest order) and the ground truth's
@@ -477,6 +517,57 @@ mod tests {
         assert_eq!(threshold_key(0.9), "0.90");
         assert_eq!(coverage_thresholds(0.9).len(), 2);
         assert_eq!(coverage_thresholds(0.85).len(), 3);
+    }
+
+    /// Reused ground-truth ranks give what ranking everything again gives, while the same
+    /// episodes are ranked with new `ĝ`; a different set of episodes is ranked afresh.
+    #[test]
+    fn reused_truth_ranks_give_the_fresh_spearmans() {
+        let mut bits = crate::testutil::xorshift(0x9E37_79B9_7F4A_7C15);
+        let mut next = || (bits() >> 11) as f64 / (1u64 << 53) as f64;
+        let lens = [3usize, 9, 1, 14, 6];
+        let g: Vec<Vec<f64>> = lens
+            .iter()
+            .map(|&n| (1..=n).map(|k| k as f64 / n as f64).collect())
+            .collect();
+        // Ties in the truth, so that its ranks are averages.
+        let p: Vec<Vec<f64>> = g
+            .iter()
+            .map(|g| g.iter().map(|v| (v * 4.0).round() / 4.0).collect())
+            .collect();
+        let zeros: Vec<Vec<u32>> = lens.iter().map(|&n| vec![0; n]).collect();
+        let nothing: Vec<Vec<f64>> = lens.iter().map(|&n| vec![0.0; n]).collect();
+        let mut cache = None;
+        for round in 0..5 {
+            let c: Vec<Vec<f64>> = g
+                .iter()
+                .map(|g| g.iter().map(|v| v + 0.3 * next() - 0.15).collect())
+                .collect();
+            // Rounds 0 and 1 rank episodes 0..5; rounds 2 and 3 the same frames in another
+            // order (other ids), round 4 all but episode 1.
+            let chosen: Vec<usize> = match round {
+                0 | 1 => (0..lens.len()).collect(),
+                2 | 3 => (0..lens.len()).rev().collect(),
+                _ => (0..lens.len()).filter(|&e| e != 1).collect(),
+            };
+            let views: Vec<EpisodeView<'_>> = chosen
+                .iter()
+                .map(|&e| EpisodeView {
+                    g: &g[e],
+                    corrected: &c[e],
+                    advantage: &nothing[e],
+                    num_matches: &zeros[e],
+                    best_kept: &nothing[e],
+                    best_any: None,
+                    progress_true: Some(&p[e]),
+                })
+                .collect();
+            let refs: Vec<&EpisodeView<'_>> = views.iter().collect();
+            let ids: Vec<u64> = chosen.iter().map(|&e| e as u64 + 100).collect();
+            let got = global_spearmans_with(&refs, &ids, &mut cache);
+            assert_eq!(got, global_spearmans(&refs), "round {round}");
+            assert!(got.corrected.is_some() && got.time.is_some());
+        }
     }
 
     /// Stats summed per episode equal the all-frame formulas of SPEC §3 computed directly.
