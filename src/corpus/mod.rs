@@ -319,7 +319,8 @@ pub struct CorpusHandle {
 }
 
 /// Which engine finds the episode pairs a new episode is matched against.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum EngineMode {
     /// Every earlier episode of the task: incremental = batch, exactly.
     Exact,
@@ -328,6 +329,7 @@ pub enum EngineMode {
     /// projection (`index.fit_frames`), `auto` at `engine.auto_switch_frames`.
     Hnsw {
         switch_frames: usize,
+        #[serde(deserialize_with = "crate::index::recorded")]
         index: IndexParams,
     },
 }
@@ -483,6 +485,10 @@ struct SavedLabels {
     /// How the vectors were held (files from before the setting were f32).
     #[serde(default)]
     vectors: Precision,
+    /// The engine that computed them; files from before the field do not say, and are not
+    /// used (the labels of another engine or other index settings must not be served).
+    #[serde(default)]
+    engine: Option<EngineMode>,
     tasks: Vec<SavedTask>,
 }
 
@@ -503,6 +509,7 @@ fn save_labels(
     snap: &Snapshot,
     params: &Params,
     vectors: Precision,
+    engine: EngineMode,
 ) -> std::io::Result<()> {
     let tasks = snap
         .tasks
@@ -523,6 +530,7 @@ fn save_labels(
         corpus_version: snap.version,
         params: *params,
         vectors,
+        engine: Some(engine),
         tasks,
     };
     let tmp = dir.join(format!("{SAVED_LABELS}.tmp"));
@@ -557,6 +565,12 @@ fn load_saved_labels(
         || saved.params != opts.params
         || saved.vectors != opts.vectors
     {
+        return None;
+    }
+    if saved.engine != Some(opts.engine) {
+        tracing::info!(
+            "{SAVED_LABELS} was computed by another engine or other index settings: recomputing"
+        );
         return None;
     }
     let infos: BTreeMap<u64, Arc<EpisodeInfo>> = episodes
@@ -1029,6 +1043,7 @@ impl Writer {
             &latest,
             &self.opts.params,
             self.opts.vectors,
+            self.opts.engine,
         ) {
             Ok(()) => tracing::info!(
                 version = self.version,
