@@ -110,9 +110,9 @@ pub fn default_variants() -> Vec<(String, IndexParams, bool)> {
             false,
         ),
         (
-            "episodes_per_query 64".into(),
+            "episodes_per_query 96".into(),
             IndexParams {
-                episodes_per_query: 64,
+                episodes_per_query: 96,
                 ..d
             },
             false,
@@ -173,18 +173,33 @@ pub fn default_variants() -> Vec<(String, IndexParams, bool)> {
             false,
         ),
         (
-            "insert_stride 4".into(),
+            "insert_stride 3".into(),
             IndexParams {
-                insert_stride: 4,
+                insert_stride: 3,
                 ..d
             },
             false,
         ),
         (
-            "links 8, ef_construction 32".into(),
+            "ef_construction 48".into(),
             IndexParams {
-                links: 8,
-                ef_construction: 32,
+                ef_construction: 48,
+                ..d
+            },
+            false,
+        ),
+        (
+            "min_nominations 1".into(),
+            IndexParams {
+                min_nominations: 1,
+                ..d
+            },
+            false,
+        ),
+        (
+            "min_nominations 3".into(),
+            IndexParams {
+                min_nominations: 3,
                 ..d
             },
             false,

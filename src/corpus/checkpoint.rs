@@ -52,6 +52,7 @@ const FORMAT: u32 = 1;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct EngineKey {
     switch_frames: usize,
+    #[serde(deserialize_with = "crate::index::recorded")]
     index: IndexParams,
 }
 

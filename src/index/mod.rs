@@ -80,6 +80,14 @@ pub struct IndexParams {
     /// episode among their top m. 1 (what versions before this setting did) matches whole
     /// episodes.
     pub match_radius: f64,
+    /// An earlier episode is matched only when at least this many query frames nominated
+    /// it, or one query ranked it among its `sure_rank` nearest: an episode nominated once,
+    /// at the edge of a single query's `c` nearest, seldom has a frame in the top m of
+    /// either episode. 1 matches every nominated episode.
+    pub min_nominations: usize,
+    /// With `min_nominations` above 1: an episode that some query ranks among its first
+    /// `sure_rank` nominations is matched however few queries nominated it (0: none is).
+    pub sure_rank: usize,
     /// Every `insert_stride`-th frame of an episode is put in the graphs (and its last one):
     /// the graphs nominate episodes, and an episode's neighbouring frames are near-duplicates,
     /// so indexing fewer of them costs little recall and saves insert and search time.
@@ -98,7 +106,9 @@ impl Default for IndexParams {
             // 8 rather than 12: a third fewer links (hnsw_rs holds an `Arc` per link), recall
             // 0.9739 against 0.9751 at 1,000 episodes (bench/RESULTS.md, session 6).
             links: 8,
-            ef_construction: 48,
+            // 32 rather than 48: the same recall at 1,000 episodes (0.9742 against 0.9744 in
+            // f16), 3% less time (bench/RESULTS.md, session 8).
+            ef_construction: 32,
             ef_search: 64,
             // At 1,000 episodes 32 nominations per query frame reached a recall of 0.932
             // and 64 reached 0.975 (target 0.95; bench/RESULTS.md).
@@ -108,10 +118,16 @@ impl Default for IndexParams {
             // 0.06 of recall (bench/RESULTS.md), which the recall target cannot spare.
             // Checkpoint manifests and recorded stats from before the key read as 1.
             match_radius: 1.0,
-            // 3 rather than 2: a third fewer points, and a query's nearest frames then span
-            // more distinct episodes, so recall rose (0.9751 -> 0.9802 at 1,000 episodes;
-            // with links 8 too, 0.9790; bench/RESULTS.md, session 6).
-            insert_stride: 3,
+            // 1: 2 matched 35% fewer pairs at 2,000 episodes, but doubled the label error
+            // there (0.0011 -> 0.0025, `urvc audit`) and left 0.0066 at 10^4, above the 0.005
+            // target (bench/RESULTS.md, session 8).
+            min_nominations: 1,
+            sure_rank: 0,
+            // 6 rather than 2 or 3: half the points, and a query's nearest frames then span
+            // more distinct episodes, so recall rose (at 1,000 episodes, f16: 0.9744 at 3,
+            // 0.9839 at 6; at 2,000 the label error fell from 0.0015 to 0.0011;
+            // bench/RESULTS.md, sessions 6 and 8).
+            insert_stride: 6,
             fit_frames: 8192,
             rebuild_dead_share: 0.25,
         }
@@ -141,6 +157,7 @@ impl IndexParams {
             ("index.episodes_per_query", self.episodes_per_query),
             ("index.query_stride", self.query_stride),
             ("index.insert_stride", self.insert_stride),
+            ("index.min_nominations", self.min_nominations),
             ("index.fit_frames", self.fit_frames),
         ] {
             if v == 0 {
@@ -280,21 +297,34 @@ pub struct IndexStats {
     pub switch_frames: Option<usize>,
 }
 
-/// Settings as recorded in a past version's stats. Those recorded before
-/// `match_radius` existed matched whole episodes (radius 1), not today's default.
+/// Settings as recorded in a past version's stats (see [`recorded`]).
 fn recorded_params<'de, D>(d: D) -> Result<Option<IndexParams>, D::Error>
 where
     D: serde::Deserializer<'de>,
 {
-    let Some(mut v) = Option::<serde_json::Value>::deserialize(d)? else {
-        return Ok(None);
-    };
+    Option::<serde_json::Value>::deserialize(d)?
+        .map(recorded_from)
+        .transpose()
+        .map_err(serde::de::Error::custom)
+}
+
+/// Settings as recorded by a past version (stats, checkpoint manifests). Those recorded
+/// before `match_radius`, `min_nominations` and `sure_rank` existed matched whole episodes
+/// (radius 1) and every nominated one, whatever today's defaults.
+pub fn recorded<'de, D>(d: D) -> Result<IndexParams, D::Error>
+where
+    D: serde::Deserializer<'de>,
+{
+    recorded_from(serde_json::Value::deserialize(d)?).map_err(serde::de::Error::custom)
+}
+
+fn recorded_from(mut v: serde_json::Value) -> Result<IndexParams, serde_json::Error> {
     if let Some(map) = v.as_object_mut() {
         map.entry("match_radius").or_insert(serde_json::json!(1.0));
+        map.entry("min_nominations").or_insert(serde_json::json!(1));
+        map.entry("sure_rank").or_insert(serde_json::json!(0));
     }
     serde_json::from_value(v)
-        .map(Some)
-        .map_err(serde::de::Error::custom)
 }
 
 impl TaskIndex {
@@ -629,19 +659,25 @@ impl TaskIndex {
             .par_iter()
             .map(|&k| self.nominate(&y[k * p..(k + 1) * p], view.g[k]))
             .collect();
-        // Per nominated episode, the first and last query frame that nominated it.
-        let mut span: HashMap<Slot, (usize, usize)> = HashMap::new();
+        // Per nominated episode: the first and last query frame that nominated it, how many
+        // did, and its best rank among a query's nominations.
+        let mut span: HashMap<Slot, (usize, usize, usize, usize)> = HashMap::new();
         for (&q, slots) in queries.iter().zip(&found) {
-            for &s in slots {
-                let e = span.entry(s).or_insert((q, q));
+            for (rank, &s) in slots.iter().enumerate() {
+                let e = span.entry(s).or_insert((q, q, 0, rank));
                 e.0 = e.0.min(q);
                 e.1 = e.1.max(q);
+                e.2 += 1;
+                e.3 = e.3.min(rank);
             }
         }
         let r = self.params.match_radius;
+        let (min, sure) = (self.params.min_nominations, self.params.sure_rank);
+        let nominated = span.len();
         let mut out: Vec<Candidate> = span
             .into_iter()
-            .map(|(slot, (first, last))| {
+            .filter(|&(_, (_, _, times, best))| times >= min || best < sure)
+            .map(|(slot, (first, last, _, _))| {
                 let (from, to) = (view.g[first] - r, view.g[last] + r);
                 let lo = view.g.partition_point(|&x| x < from);
                 let hi = lo + view.g[lo..].partition_point(|&x| x <= to);
@@ -649,6 +685,7 @@ impl TaskIndex {
             })
             .collect();
         out.sort_unstable_by_key(|c| c.slot);
+        tracing::trace!(nominated, matched = out.len(), "candidate episodes");
         out
     }
 
@@ -802,6 +839,109 @@ mod tests {
         .into_iter()
         .map(|r| Arc::new(validate(r).expect("valid synthetic episode")))
         .collect()
+    }
+
+    /// Settings recorded before `match_radius`, `min_nominations` and `sure_rank` existed read
+    /// as what those versions did (whole episodes, every nominated one), not as today's
+    /// defaults; settings recorded with them read back unchanged.
+    #[test]
+    fn settings_recorded_before_the_nomination_keys_read_as_those_versions_did() {
+        let now = IndexParams {
+            links: 11,
+            match_radius: 0.4,
+            min_nominations: 3,
+            sure_rank: 5,
+            ..IndexParams::default()
+        };
+        let mut old = serde_json::to_value(now).expect("json");
+        assert_eq!(recorded_from(old.clone()).expect("read"), now);
+        if let Some(m) = old.as_object_mut() {
+            for k in ["match_radius", "min_nominations", "sure_rank"] {
+                assert!(m.remove(k).is_some(), "{k} is recorded");
+            }
+        }
+        let read = recorded_from(old).expect("read");
+        assert_eq!(
+            read,
+            IndexParams {
+                match_radius: 1.0,
+                min_nominations: 1,
+                sure_rank: 0,
+                ..now
+            }
+        );
+    }
+
+    /// With `min_nominations = k` and `sure_rank = r`, the candidates are the episodes that
+    /// at least `k` query frames nominate or one ranks among its first `r` (each query's
+    /// nominations taken on their own), so raising `k` only ever drops candidates, and
+    /// `k = 1` keeps every nominated one.
+    #[test]
+    fn candidates_are_those_nominated_often_enough() {
+        let eps = episodes(40);
+        let gs: Vec<Vec<f64>> = eps.iter().map(|e| e.time_labels()).collect();
+        let view = |s: usize| EpisodeView {
+            embeddings: eps[s].embeddings.view(),
+            g: &gs[s],
+            dim: eps[s].dim,
+        };
+        let base = IndexParams {
+            episodes_per_query: 3,
+            query_stride: 2,
+            insert_stride: 1,
+            ..IndexParams::default()
+        };
+        let indexed: Vec<ToIndex<'_>> = (0..30)
+            .map(|s| (s as Slot, view(s), Some(&eps[s])))
+            .collect();
+        let mut index = TaskIndex::build(base, 0.3, 0.0, &indexed);
+        let mut dropped = [0usize; 3];
+        for s in 30..40 {
+            let v = view(s);
+            let n = v.len();
+            let mut queries: Vec<usize> = (0..n).step_by(base.query_stride).collect();
+            if queries.last() != Some(&(n - 1)) {
+                queries.push(n - 1);
+            }
+            // Per nominated episode: how many queries nominated it, its best rank.
+            let mut seen: HashMap<Slot, (usize, usize)> = HashMap::new();
+            for &q in &queries {
+                let y = v.embeddings.f32();
+                let found = index.nominate(&y[q * v.dim..(q + 1) * v.dim], v.g[q]);
+                for (rank, slot) in found.into_iter().enumerate() {
+                    let e = seen.entry(slot).or_insert((0, rank));
+                    e.0 += 1;
+                    e.1 = e.1.min(rank);
+                }
+            }
+            for sure in [0, 1, 2] {
+                let mut last: Option<Vec<Slot>> = None;
+                for k in 1..=4 {
+                    index.params.min_nominations = k;
+                    index.params.sure_rank = sure;
+                    let got: Vec<Slot> = index.candidates(v).into_iter().map(|c| c.slot).collect();
+                    let mut want: Vec<Slot> = seen
+                        .iter()
+                        .filter(|&(_, &(t, best))| t >= k || best < sure)
+                        .map(|(&s, _)| s)
+                        .collect();
+                    want.sort_unstable();
+                    assert_eq!(
+                        got, want,
+                        "episode {s}, min_nominations {k}, sure_rank {sure}"
+                    );
+                    if let Some(l) = &last {
+                        assert!(got.iter().all(|x| l.contains(x)));
+                        dropped[sure] += l.len() - got.len();
+                    }
+                    last = Some(got);
+                }
+            }
+        }
+        assert!(
+            dropped[0] > 0,
+            "raising min_nominations dropped no candidate"
+        );
     }
 
     /// Deleting past the dead share rebuilds in the background: meanwhile the deleted
