@@ -1226,6 +1226,7 @@ impl Writer {
         let n = episode.len();
         // The new episode meets every candidate: widened once if it is held in f16.
         let wide = episode.embeddings.view().f32();
+        let t0 = Instant::now();
         let earlier: Vec<Candidate> = match &ts.index {
             None => ts
                 .order
@@ -1239,6 +1240,7 @@ impl Writer {
             }),
         };
         let cap = ts.index.as_ref().and(self.opts.params.top_m).map(kept_cap);
+        let t_nominate = t0.elapsed();
         let pairs = {
             let b = EpisodeView {
                 embeddings: EmbRef::F32(&wide),
@@ -1286,8 +1288,10 @@ impl Writer {
             }
             pairs
         };
+        let t_pairs = t0.elapsed();
         // The new episode's own frames: one representative per earlier episode, gathered in
         // ingest order, then stably sorted by similarity so that ties keep that order.
+        let pairs_matched = pairs.len();
         let mut own: Vec<Vec<Kept>> = vec![Vec::new(); n];
         let earlier: Vec<Slot> = earlier
             .into_iter()
@@ -1386,6 +1390,7 @@ impl Writer {
         self.by_id
             .insert(episode.id.clone(), (episode.task.clone(), slot));
         ts.members.push(Some(member));
+        let t_kept = t0.elapsed();
         if let Some(index) = ts.index.as_mut() {
             if let Some(m) = ts.members.get(slot as usize).and_then(Option::as_ref) {
                 let v = EpisodeView {
@@ -1395,6 +1400,14 @@ impl Writer {
                 };
                 index.insert_episode(slot, v, Some(&m.episode));
             }
+            tracing::debug!(
+                pairs = pairs_matched,
+                nominate_ms = t_nominate.as_secs_f64() * 1e3,
+                pairs_ms = (t_pairs - t_nominate).as_secs_f64() * 1e3,
+                kept_ms = (t_kept - t_pairs).as_secs_f64() * 1e3,
+                insert_ms = (t0.elapsed() - t_kept).as_secs_f64() * 1e3,
+                "episode matched"
+            );
         } else if let EngineMode::Hnsw {
             switch_frames,
             index,
