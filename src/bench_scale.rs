@@ -34,6 +34,8 @@ pub struct ScaleConfig {
     /// How the corpus holds its embeddings (`engine.vectors`).
     pub vectors: crate::vectors::Precision,
     pub data_dir: std::path::PathBuf,
+    /// Episodes whose served labels are audited against exact ones at the end (0: none).
+    pub audit: usize,
 }
 
 /// One point of the curve.
@@ -68,6 +70,9 @@ pub struct ScaleReport {
     /// file removed so that the hnsw state must be loaded from the checkpoint (or, with the
     /// exact engine, recomputed from the store).
     pub restart_seconds: f64,
+    /// The restarted corpus's labels against exact ones on a sample of episodes
+    /// ([`crate::audit`]), after the peak was read.
+    pub audit: Option<crate::audit::TaskAudit>,
 }
 
 /// The process's peak resident set (VmHWM), MiB; 0 where /proc is not readable.
@@ -182,6 +187,17 @@ pub fn bench_scale(
     let opened = Store::open_at(&cfg.data_dir, cfg.vectors).map_err(|e| e.to_string())?;
     let (handle, writer, _) = corpus::start(opened, opts).map_err(|e| e.to_string())?;
     let restart_seconds = t.elapsed().as_secs_f64();
+    let audit = if cfg.audit > 0 {
+        let snap = handle.latest();
+        snap.tasks
+            .values()
+            .next()
+            .map(|t| crate::audit::audit_task(t, &cfg.params, cfg.audit, cfg.threads))
+            .transpose()
+            .map_err(|e| e.to_string())?
+    } else {
+        None
+    };
     drop(handle);
     let _ = writer.join();
     let raw = (frames * cfg.dim * 2) as f64 / (1024.0 * 1024.0);
@@ -196,5 +212,6 @@ pub fn bench_scale(
         memory_ratio: peak / raw.max(1e-9),
         shutdown_seconds,
         restart_seconds,
+        audit,
     })
 }

@@ -31,6 +31,7 @@
 //!   diagnostics of `/v1/stats` (`api::diagnostics`), the dashboard and its read routes
 //!   (`api::ui`).
 //! - [`bench_index`]: `urvc bench agreement`, the hnsw engine against exact.
+//! - [`audit`]: `urvc audit`, a stored corpus's served labels against exact ones, sampled.
 //! - [`bench_scale`]: `urvc bench scale`, a corpus streamed through the write path.
 //! - [`bench_serve`]: `urvc bench serve`, a bounded loopback load generator.
 //! - [`ingest`]: images in — MCAP recordings read into episodes, camera frames embedded by an
@@ -43,6 +44,7 @@
 //! files or turns errors into exit codes.
 
 pub mod api;
+pub mod audit;
 pub mod bench;
 pub mod bench_index;
 pub mod bench_scale;

@@ -87,6 +87,9 @@ enum Command {
     Serve(ServeArgs),
     /// Export the labels of a stored corpus at a corpus version, for training pipelines.
     Export(ExportArgs),
+    /// How far the labels a stored corpus serves are from the exact engine's, on a sample of
+    /// its episodes (each matched against all others). Stop the service first.
+    Audit(AuditArgs),
     /// Embed an MCAP recording into one episode (a JSON line): its camera frames through an
     /// ONNX image encoder, or, when it carries them, its embeddings as they are.
     Embed {
@@ -218,6 +221,10 @@ enum BenchCommand {
         /// A fresh data directory [default: a temporary one, removed after].
         #[arg(long)]
         data_dir: Option<PathBuf>,
+        /// Episodes whose labels are audited against exact ones at the end (as `urvc
+        /// audit`; 0: none).
+        #[arg(long, default_value_t = 16)]
+        audit: usize,
     },
     /// The exact engine's GFLOP/s against a plain faer GEMM, and against the O(N²) loop.
     Exact {
@@ -299,6 +306,38 @@ struct ServeArgs {
     /// Seed a small synthetic corpus through the HTTP ingest path and print where to look.
     #[arg(long)]
     demo: bool,
+}
+
+fn engine_name(e: Engine) -> &'static str {
+    match e {
+        Engine::Exact => "exact",
+        Engine::Hnsw => "hnsw",
+        Engine::Auto => "auto",
+    }
+}
+
+#[derive(Args)]
+struct AuditArgs {
+    /// Configuration file, the service's (TOML; see config/urvc.toml) [default: built-in
+    /// defaults].
+    #[arg(long, env = "URVC_CONFIG")]
+    config: Option<PathBuf>,
+    /// Directory of the database and vector segments [default: ./urvc-data].
+    #[arg(long)]
+    data_dir: Option<PathBuf>,
+    /// Matching engine (as the service's `engine.kind`).
+    #[arg(long, value_enum)]
+    engine: Option<Engine>,
+    /// Episodes per task whose exact labels are computed, evenly spaced in ingest order
+    /// (each costs one episode pair per stored episode).
+    #[arg(long, default_value_t = 16)]
+    episodes: usize,
+    /// Only this task.
+    #[arg(long)]
+    task: Option<String>,
+    /// Worker threads [default: the machine's cores].
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -690,14 +729,7 @@ fn run(cli: Cli) -> Result<()> {
             let flags = urvc::config::Overrides {
                 listen: a.listen,
                 data_dir: a.data_dir,
-                engine: a.engine.map(|e| {
-                    match e {
-                        Engine::Exact => "exact",
-                        Engine::Hnsw => "hnsw",
-                        Engine::Auto => "auto",
-                    }
-                    .to_string()
-                }),
+                engine: a.engine.map(|e| engine_name(e).to_string()),
                 tau: a.tau,
                 rho: a.rho,
                 top_m: a.top_m,
@@ -714,6 +746,47 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Export(a) => export(a),
+        Command::Audit(a) => {
+            let flags = urvc::config::Overrides {
+                data_dir: a.data_dir,
+                engine: a.engine.map(|e| engine_name(e).to_string()),
+                threads: a.threads,
+                ..urvc::config::Overrides::default()
+            };
+            let cfg =
+                urvc::config::Config::load(a.config.as_deref(), |k| std::env::var(k).ok(), &flags)
+                    .map_err(|e| BadInput(e.to_string()))?;
+            if a.episodes == 0 {
+                return Err(BadInput("--episodes: must be at least 1".into()).into());
+            }
+            let audits =
+                urvc::audit::audit_data_dir(&cfg, a.task.as_deref(), a.episodes).map_err(|e| {
+                    match e {
+                        urvc::audit::AuditError::Store(_) | urvc::audit::AuditError::Corpus(_) => {
+                            anyhow::Error::new(e)
+                        }
+                        other => BadInput(other.to_string()).into(),
+                    }
+                })?;
+            println!("{}", serde_json::to_string_pretty(&audits)?);
+            eprintln!("| task | engine | episodes | audited | frames | MAE | p99 |Δĝ| | max |Δĝ| | share > 0.01 |");
+            eprintln!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+            for t in &audits {
+                eprintln!(
+                    "| {} | {} | {} | {} | {} | {:.5} | {:.4} | {:.4} | {:.4} |",
+                    t.task,
+                    t.engine.as_deref().unwrap_or("–"),
+                    t.episodes,
+                    t.episodes_audited,
+                    t.frames_audited,
+                    t.mae,
+                    t.p99_abs_error,
+                    t.max_abs_error,
+                    t.share_over_0_01
+                );
+            }
+            Ok(())
+        }
         Command::Embed {
             input,
             output,
@@ -958,6 +1031,7 @@ fn run(cli: Cli) -> Result<()> {
                     vectors,
                     index,
                     data_dir,
+                    audit,
                 },
         } => {
             let mut ec = urvc::config::EngineConfig {
@@ -1003,6 +1077,7 @@ fn run(cli: Cli) -> Result<()> {
                 keep_versions: keep_versions.max(1),
                 vectors,
                 data_dir: dir.clone(),
+                audit,
             };
             let bar = ProgressBar::new(episodes as u64).with_style(
                 ProgressStyle::with_template(
@@ -1040,6 +1115,12 @@ fn run(cli: Cli) -> Result<()> {
                 "total {:.0} s; peak RSS {:.0} MiB = {:.2} × the raw f16 vectors; shutdown {:.1} s, restart {:.1} s",
                 r.total_seconds, r.peak_rss_mib, r.memory_ratio, r.shutdown_seconds, r.restart_seconds
             );
+            if let Some(a) = &r.audit {
+                eprintln!(
+                    "audit ({} episodes, {} frames, {:.0} s): |served − exact| mean {:.5}, p99 {:.4}, max {:.4}, share > 0.01 {:.4}",
+                    a.episodes_audited, a.frames_audited, a.seconds, a.mae, a.p99_abs_error, a.max_abs_error, a.share_over_0_01
+                );
+            }
             Ok(())
         }
         Command::Bench {

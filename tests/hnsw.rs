@@ -661,3 +661,145 @@ fn vectors_held_in_f16_serve_what_batch_computes_at_f16() {
     );
     same_labels(&server, &served, "restarted at f32 on the rounded store");
 }
+
+/// `urvc audit` on a stopped service's data directory. With every episode audited, its errors
+/// are those of the served labels against `urvc correct --engine exact` on the same episodes
+/// in the same order; with a sample, those of the sampled episodes alone; where the service
+/// runs exact, they are zero. A task that does not exist is refused by name.
+#[test]
+fn audit_measures_the_served_labels_against_exact() {
+    let (tmp, server, all) = serve_thirty(SERVE_CONFIG);
+    let served: Vec<urvc::model::Labels> = all[..30]
+        .iter()
+        .map(|r| server.labels(&r.episode_id))
+        .collect();
+    assert!(server.terminate(), "clean shutdown");
+    let recs: Vec<_> = all[..30].iter().collect();
+    let exact = batch_labels(tmp.path(), &recs, &["--engine", "exact", "--top-m", "4"]);
+    let errors = |which: &[usize]| -> Vec<f64> {
+        which
+            .iter()
+            .flat_map(|&i| {
+                let s = &served[i];
+                let e = &exact[&s.episode_id];
+                s.corrected
+                    .iter()
+                    .zip(e.corrected.iter())
+                    .map(|(a, b)| (a - b).abs())
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    };
+    let cfg = tmp.path().join("urvc.toml");
+    let audit = |extra: &[&str]| -> std::process::Output {
+        std::process::Command::new(BIN)
+            .arg("audit")
+            .arg("--config")
+            .arg(&cfg)
+            .arg("--data-dir")
+            .arg(tmp.path().join("data"))
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .output()
+            .expect("run urvc audit")
+    };
+    let report = |extra: &[&str]| -> serde_json::Value {
+        let out = audit(extra);
+        assert!(
+            out.status.success(),
+            "urvc audit {extra:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("audit JSON");
+        assert_eq!(v.as_array().map(Vec::len), Some(1), "{v}");
+        v[0].clone()
+    };
+    let check = |v: &serde_json::Value, want: &[f64]| {
+        let mean = want.iter().sum::<f64>() / want.len() as f64;
+        let max = want.iter().copied().fold(0.0, f64::max);
+        assert_eq!(v["frames_audited"], want.len(), "{v}");
+        assert!(
+            (v["mae"].as_f64().unwrap_or(-1.0) - mean).abs() < 1e-12,
+            "{v} vs {mean}"
+        );
+        assert!(
+            (v["max_abs_error"].as_f64().unwrap_or(-1.0) - max).abs() < 1e-12,
+            "{v}"
+        );
+    };
+    let everything: Vec<usize> = (0..30).collect();
+    let whole = errors(&everything);
+    assert!(
+        whole.iter().any(|&e| e > 0.0),
+        "at 6 nominations per query some label must differ from exact for this test to mean anything"
+    );
+    let v = report(&["--episodes", "30"]);
+    assert_eq!(v["engine"], "hnsw", "{v}");
+    assert_eq!(v["episodes"], 30, "{v}");
+    check(&v, &whole);
+    let sampled = urvc::audit::spread(30, 5);
+    assert_eq!(sampled.len(), 5);
+    let v = report(&["--episodes", "5"]);
+    assert_eq!(v["episodes_audited"], 5, "{v}");
+    check(&v, &errors(&sampled));
+    let v = report(&["--episodes", "30", "--engine", "exact"]);
+    assert_eq!(v["engine"], "exact", "{v}");
+    check(&v, &vec![0.0; whole.len()]);
+    let out = audit(&["--task", "no-such-task"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("no-such-task") && err.contains("default"),
+        "{err}"
+    );
+}
+
+/// `urvc bench scale` streams its corpus through the write path, reports the curve's last
+/// point and the memory, and audits the restarted corpus's labels on the episodes asked.
+#[test]
+fn bench_scale_reports_its_curve_and_audits_the_labels() {
+    let out = std::process::Command::new(BIN)
+        .args([
+            "bench",
+            "scale",
+            "--episodes",
+            "40",
+            "--frames",
+            "20",
+            "--dim",
+            "24",
+            "--top-m",
+            "4",
+            "--episodes-per-query",
+            "6",
+            "--vectors",
+            "f16",
+            "--index",
+            "fit_frames=300",
+            "--audit",
+            "4",
+        ])
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run urvc bench scale");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("report JSON");
+    let points = v["points"].as_array().expect("points");
+    let last = points.last().expect("a point");
+    assert_eq!(last["episodes"], 40, "{v}");
+    assert_eq!(last["frames"], 800, "{v}");
+    assert_eq!(last["engine"], "hnsw", "{v}");
+    assert!(v["peak_rss_mib"].as_f64().unwrap_or(0.0) > 0.0, "{v}");
+    let a = &v["audit"];
+    assert_eq!(a["episodes"], 40, "{v}");
+    assert_eq!(a["episodes_audited"], 4, "{v}");
+    assert_eq!(a["frames_audited"], 80, "{v}");
+    assert_eq!(a["pairs"], 4 * 39 - 6, "{v}");
+    let mae = a["mae"].as_f64().expect("mae");
+    let max = a["max_abs_error"].as_f64().expect("max");
+    assert!((0.0..=max).contains(&mae) && max <= 0.6, "{v}");
+}

@@ -135,14 +135,7 @@ pub async fn serve(
         None => None,
     };
     let data_dir = config.server.data_dir.clone();
-    let opts = CorpusOptions {
-        params: config.engine.params(),
-        threads: config.engine.threads(),
-        keep_versions: config.server.keep_versions,
-        engine: crate::corpus::EngineMode::from_config(&config.engine),
-        checkpoint_every: config.engine.checkpoint_every,
-        vectors: config.engine.vectors,
-    };
+    let opts = CorpusOptions::from_config(&config);
     let (corpus, writer, startup) = tokio::task::spawn_blocking(move || {
         let opened = Store::open_at(&data_dir, opts.vectors)?;
         if opened.orphan_bytes > 0 {

@@ -366,6 +366,20 @@ pub struct CorpusOptions {
     pub vectors: Precision,
 }
 
+impl CorpusOptions {
+    /// The writer `urvc serve` runs with `config`.
+    pub fn from_config(config: &crate::config::Config) -> Self {
+        CorpusOptions {
+            params: config.engine.params(),
+            threads: config.engine.threads(),
+            keep_versions: config.server.keep_versions,
+            engine: EngineMode::from_config(&config.engine),
+            checkpoint_every: config.engine.checkpoint_every,
+            vectors: config.engine.vectors,
+        }
+    }
+}
+
 /// What start-up rebuilt.
 #[derive(Debug, Clone, Copy)]
 pub struct Startup {
