@@ -33,6 +33,8 @@ pub struct ScaleConfig {
     pub keep_versions: usize,
     /// How the corpus holds its embeddings (`engine.vectors`).
     pub vectors: crate::vectors::Precision,
+    /// Directions of the similarity bounds (`engine.bound_dim`).
+    pub bound_dim: usize,
     pub data_dir: std::path::PathBuf,
     /// Episodes whose served labels are audited against exact ones at the end (0: none).
     pub audit: usize,
@@ -115,6 +117,7 @@ pub fn bench_scale(
         engine: cfg.engine,
         checkpoint_every: 0,
         vectors: cfg.vectors,
+        bound_dim: cfg.bound_dim,
     };
     let (handle, writer, _) = corpus::start(opened, opts).map_err(|e| e.to_string())?;
     let rt = tokio::runtime::Builder::new_current_thread()

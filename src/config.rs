@@ -158,6 +158,10 @@ pub struct EngineConfig {
     /// How embeddings are held in memory: `f32` as given, or `f16` (half the memory; each
     /// episode rounded once where it enters, see [`crate::vectors`]).
     pub vectors: crate::vectors::Precision,
+    /// With hnsw/auto: directions of the bounds that let a write skip the similarity
+    /// products that cannot reach the keep floor (0: compute them all). Labels are the same
+    /// either way; it costs `2·bound_dim + 8` bytes per stored frame.
+    pub bound_dim: usize,
 }
 
 impl Default for EngineConfig {
@@ -175,9 +179,13 @@ impl Default for EngineConfig {
             positive_frac: p.positive_frac,
             threads: 0,
             vectors: crate::vectors::Precision::F32,
+            bound_dim: DEFAULT_BOUND_DIM,
         }
     }
 }
+
+/// Bound directions: see `bench/RESULTS.md` (session 9).
+pub const DEFAULT_BOUND_DIM: usize = 64;
 
 /// Versions between two checkpoints of the hnsw state: at 10^4 episodes a checkpoint
 /// writes a few GB, and a crash then replays at most this many episodes at start.

@@ -218,6 +218,9 @@ enum BenchCommand {
         /// applied after the flags above.
         #[arg(long)]
         index: Option<String>,
+        /// Directions of the similarity bounds that skip products (`engine.bound_dim`; 0: none).
+        #[arg(long, default_value_t = urvc::config::DEFAULT_BOUND_DIM)]
+        bound_dim: usize,
         /// A fresh data directory [default: a temporary one, removed after].
         #[arg(long)]
         data_dir: Option<PathBuf>,
@@ -1030,6 +1033,7 @@ fn run(cli: Cli) -> Result<()> {
                     keep_versions,
                     vectors,
                     index,
+                    bound_dim,
                     data_dir,
                     audit,
                 },
@@ -1076,6 +1080,7 @@ fn run(cli: Cli) -> Result<()> {
                 window: 50,
                 keep_versions: keep_versions.max(1),
                 vectors,
+                bound_dim,
                 data_dir: dir.clone(),
                 audit,
             };

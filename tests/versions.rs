@@ -46,6 +46,7 @@ fn versions_share_unchanged_series_and_keep_their_own() {
         engine: EngineMode::Exact,
         checkpoint_every: 0,
         vectors: urvc::vectors::Precision::F32,
+        bound_dim: 0,
     };
     let (handle, writer, _) = corpus::start(store, opts).expect("corpus starts");
     let rt = tokio::runtime::Builder::new_current_thread()

@@ -446,6 +446,11 @@ pub(super) fn restore(w: &mut Writer, ck: Checkpoint, episodes: Vec<StoredEpisod
         // A checkpoint can hold bands whose rebuild was in flight when it was written.
         if let Some(index) = ts.index.as_mut() {
             index.rebuild_due();
+            // Not checkpointed: any basis gives the same labels, and refitting costs less
+            // than writing and checking the rows would.
+            if let EngineMode::Hnsw { index: ip, .. } = w.opts.engine {
+                ts.fit_bounds(w.opts.bound_dim, ip.fit_frames);
+            }
         }
         if ts.order.is_empty() {
             w.task_dim.remove(&task);

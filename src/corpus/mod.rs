@@ -23,11 +23,13 @@ use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
 use std::sync::{mpsc, Arc, Mutex, OnceLock, RwLock};
 use std::time::Instant;
 
+use rayon::prelude::*;
 use serde::Serialize;
 
 mod checkpoint;
 
 use crate::correct::advantage::{advantage, positive_labels_near, Bracket};
+use crate::correct::bound::{BoundBasis, BoundRows};
 use crate::correct::exact::{
     match_pair_rows_wanted, nomination_margin, score_deferred, EpisodeView, MatchParams,
     PairMatches, PairScratch, Wanted, NOT_DEFERRED,
@@ -364,6 +366,10 @@ pub struct CorpusOptions {
     /// How episodes' embeddings are held (the store must be opened at the same: see
     /// [`Store::open_at`]); ingested episodes are rounded to it before anything else.
     pub vectors: Precision,
+    /// With the hnsw engine: directions of the bounds that let a write skip the products
+    /// that cannot reach the keep floor ([`crate::correct::bound`]); 0: none. The labels
+    /// do not depend on it.
+    pub bound_dim: usize,
 }
 
 impl CorpusOptions {
@@ -376,6 +382,7 @@ impl CorpusOptions {
             engine: EngineMode::from_config(&config.engine),
             checkpoint_every: config.engine.checkpoint_every,
             vectors: config.engine.vectors,
+            bound_dim: config.engine.bound_dim,
         }
     }
 }
@@ -868,6 +875,15 @@ struct TaskState {
     positive_bracket: Option<Bracket>,
     /// The ground truth's ranks over the episodes the stats last sampled.
     truth_ranks: Option<metrics::TruthRanks>,
+    /// With the index and `bound_dim`: the bound basis and each live episode's bound rows.
+    bounds: Option<TaskBounds>,
+}
+
+/// A task's bounds on similarities ([`crate::correct::bound`]).
+struct TaskBounds {
+    basis: BoundBasis,
+    /// By slot; `None` for deleted episodes.
+    rows: Vec<Option<BoundRows>>,
 }
 
 impl TaskState {
@@ -898,6 +914,13 @@ impl TaskState {
             // Tombstoned now; bands with enough dead points are rebuilt from the live ones.
             index.remove_episode(slot);
         }
+        if let Some(rows) = self
+            .bounds
+            .as_mut()
+            .and_then(|b| b.rows.get_mut(slot as usize))
+        {
+            *rows = None;
+        }
         let m = self.members.get_mut(slot as usize)?.take()?;
         self.order.remove(&m.seq);
         self.frames -= m.g.len();
@@ -922,6 +945,31 @@ impl TaskState {
                 list.shrink_to(cap + 1);
             }
         }
+    }
+
+    /// Fits the bound basis (`d` directions) on the live episodes and computes the bound
+    /// rows of each: at the switch to hnsw and after a checkpoint's load. Which basis is
+    /// fitted changes only how many products a write skips, never its result.
+    fn fit_bounds(&mut self, d: usize, fit_frames: usize) {
+        let live: Vec<(Slot, EpisodeView<'_>)> = self
+            .order
+            .values()
+            .filter_map(|&s| Some((s, self.view(s)?)))
+            .collect();
+        let views: Vec<EpisodeView<'_>> = live.iter().map(|(_, v)| *v).collect();
+        let bounds = BoundBasis::fit(&views, d, fit_frames).map(|basis| {
+            let mut rows: Vec<Option<BoundRows>> = Vec::new();
+            rows.resize_with(self.members.len(), || None);
+            let made: Vec<(Slot, BoundRows)> = live
+                .par_iter()
+                .map(|(s, v)| (*s, basis.rows(v.embeddings, v.dim)))
+                .collect();
+            for (s, r) in made {
+                rows[s as usize] = Some(r);
+            }
+            TaskBounds { basis, rows }
+        });
+        self.bounds = bounds;
     }
 
     /// Swaps in the band graphs rebuilt in the background since the last write.
@@ -1255,6 +1303,10 @@ impl Writer {
         };
         let cap = ts.index.as_ref().and(self.opts.params.top_m).map(kept_cap);
         let t_nominate = t0.elapsed();
+        let own_bounds = ts
+            .bounds
+            .as_ref()
+            .map(|tb| tb.basis.rows(EmbRef::F32(&wide), episode.dim));
         let pairs = {
             let b = EpisodeView {
                 embeddings: EmbRef::F32(&wide),
@@ -1288,9 +1340,16 @@ impl Writer {
                         g: &m.g,
                         dim: m.episode.dim,
                     };
+                    let bounds = ts
+                        .bounds
+                        .as_ref()
+                        .and_then(|tb| tb.rows.get(c.slot as usize)?.as_ref())
+                        .zip(own_bounds.as_ref())
+                        .map(|(ra, rb)| (ra.view(), rb.view()));
                     let wanted = Wanted {
                         a_above: f.as_deref().filter(|f| f.len() == v.len()),
                         defer_b: cap.is_some(),
+                        bounds,
                     };
                     (v, c.rows.clone(), wanted)
                 })
@@ -1414,6 +1473,12 @@ impl Writer {
                 };
                 index.insert_episode(slot, v, Some(&m.episode));
             }
+            if let (Some(tb), Some(rows)) = (ts.bounds.as_mut(), own_bounds) {
+                if tb.rows.len() <= slot as usize {
+                    tb.rows.resize_with(slot as usize + 1, || None);
+                }
+                tb.rows[slot as usize] = Some(rows);
+            }
             tracing::debug!(
                 pairs = pairs_matched,
                 nominate_ms = t_nominate.as_secs_f64() * 1e3,
@@ -1454,6 +1519,7 @@ impl Writer {
                     "task switched from the exact engine to hnsw (band graphs built)"
                 );
                 ts.index = Some(built);
+                ts.fit_bounds(self.opts.bound_dim, index.fit_frames);
             }
         }
     }

@@ -15,6 +15,7 @@
 //! [`nomination_margin`] of the row's f32 maximum is re-scored with a fixed-order f64 dot
 //! product, and the representative and the `ρ` test use that f64 score with SPEC's tie rules.
 
+use super::bound::{need_mask, BoundView, MaskScratch, SLACK};
 use super::kernel::{band_products, Band, Kernel, Products};
 use crate::vectors::EmbRef;
 
@@ -98,6 +99,9 @@ pub struct PairScratch {
     /// Single rows widened from f16 for f64 scores.
     row_q: Vec<f32>,
     row_c: Vec<f32>,
+    /// With [`Wanted::bounds`]: the kernel's mask and what computes it.
+    need: Vec<bool>,
+    mask: MaskScratch,
     /// The products' implementation; detected on first use unless set.
     kernel: Option<Kernel>,
 }
@@ -289,6 +293,11 @@ pub struct Wanted<'w> {
     /// each one's frame of `a`, for [`score_deferred`] once the caller knows which can matter.
     /// (Near-ties are still decided here, among their candidates.)
     pub defer_b: bool,
+    /// Bound rows of the whole `a` and `b` ([`super::bound`]): the products whose bound
+    /// cannot reach the keep floor are not computed. Nothing returned changes but the band
+    /// maxima below the floor (`a_best_band`, `b_best_band`, `-inf` where all is skipped)
+    /// and `computed_pairs`; not used with `coverage_any`.
+    pub bounds: Option<(BoundView<'w>, BoundView<'w>)>,
 }
 
 /// No deferred representative, in [`PairMatches::b_deferred`].
@@ -327,12 +336,6 @@ pub fn match_pair_wanted(
     band_ranges(b.g, a.g, tau, &mut s.lo, &mut s.hi);
     band_ranges(a.g, b.g, tau, &mut s.col_lo, &mut s.col_hi);
     out.band_pairs = s.lo.iter().zip(&s.hi).map(|(l, h)| (h - l) as u64).sum();
-    let band = Band {
-        row_lo: &s.lo,
-        row_hi: &s.hi,
-        col_lo: &s.col_lo,
-        col_hi: &s.col_hi,
-    };
     let kernel = *s.kernel.get_or_insert_with(Kernel::detect);
     let dim = a.dim;
     // The products stream one operand's rows and copy the other's in strips. The strip
@@ -346,14 +349,34 @@ pub fn match_pair_wanted(
         _ => None,
     };
     let swap = streamed_b.is_some();
+    // The kernel's rows are the streamed side's frames, its strips' columns the other's.
+    let (row_lo, row_hi, col_lo, col_hi) = if swap {
+        (&s.col_lo, &s.col_hi, &s.lo, &s.hi)
+    } else {
+        (&s.lo, &s.hi, &s.col_lo, &s.col_hi)
+    };
+    let masked = match wanted.bounds {
+        Some((ba, bb)) if !any && ba.len() == na && bb.len() == nb => {
+            let (rows, cols) = if swap { (bb, ba) } else { (ba, bb) };
+            // Skipped products must lie below the floor by a margin, so that no near-tie
+            // of a representative is among them: a kernel value exceeds the exact one by at
+            // most half a margin, the exact one its bound by at most `SLACK`.
+            let margin = nomination_margin(dim);
+            let below = mp.keep as f32 - 2.5 * margin - SLACK;
+            need_mask(rows, cols, row_lo, row_hi, below, &mut s.mask, &mut s.need);
+            true
+        }
+        _ => false,
+    };
+    let band = Band {
+        row_lo,
+        row_hi,
+        col_lo,
+        col_hi,
+        need: masked.then_some(&s.need[..]),
+    };
     let p = &mut s.products;
     let (wide_a, wide_b): (Option<&[f32]>, Option<&[f32]>) = if let Some(eb) = streamed_b {
-        let band = Band {
-            row_lo: &s.col_lo,
-            row_hi: &s.col_hi,
-            col_lo: &s.lo,
-            col_hi: &s.hi,
-        };
         band_products(kernel, eb, a.embeddings, dim, band, any, p);
         (None, Some(eb))
     } else {
@@ -501,6 +524,10 @@ pub fn match_pair_rows_wanted(
         embeddings: b.embeddings.slice(lo * b.dim..hi * b.dim),
         g: &b.g[lo..hi],
         dim: b.dim,
+    };
+    let wanted = Wanted {
+        bounds: wanted.bounds.map(|(ba, bb)| (ba, bb.window(lo, hi))),
+        ..wanted
     };
     let mut part = match_pair_wanted(a, window, mp, wanted, scratch);
     for r in part.a_in_b.iter_mut().flatten() {
@@ -979,7 +1006,7 @@ mod tests {
                     _ => 2.0,
                 })
                 .collect();
-            let wanted = Wanted { a_above: Some(&floors), defer_b: true };
+            let wanted = Wanted { a_above: Some(&floors), defer_b: true, bounds: None };
             let part = match_pair_rows_wanted(a_held, b, rows.clone(), &mp, wanted, &mut scratch);
             proptest::prop_assert_eq!(&part.a_best_band, &whole.a_best_band);
             proptest::prop_assert_eq!(&part.b_best_band, &whole.b_best_band);
@@ -1005,6 +1032,166 @@ mod tests {
             }
             if rows.contains(&0) && na >= 3 && nb >= 3 {
                 proptest::prop_assert!(deferred > 0, "b's frame 0 is deferred");
+            }
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+
+        /// Skipping the products whose bound is below the keep floor changes no
+        /// representative (deferred or scored), and no band maximum that reaches the floor;
+        /// every kernel skips the same products, so with bounds they agree with each other
+        /// as they do without. Both orientations (`a` held in f16 streams `b`), row windows,
+        /// floors on `a` and copied frames (near-ties) included.
+        #[test]
+        fn bounds_skip_only_what_cannot_be_kept(
+            seed in 0u64..1 << 40,
+            na in 1usize..40,
+            nb in 1usize..40,
+            from in 0usize..10,
+            len in 0usize..42,
+            keep in proptest::sample::select(vec![0.5f64, 0.85, 0.9, 0.95]),
+            d in proptest::sample::select(vec![2usize, 6, 12]),
+            half_a: bool,
+            floor_seed in 0u64..1 << 20,
+        ) {
+            use crate::correct::bound::BoundBasis;
+            use crate::vectors::{Embeddings, Precision};
+            let dim = 24;
+            let ga: Vec<f64> = (1..=na).map(|k| k as f64 / na as f64).collect();
+            let gb: Vec<f64> = (1..=nb).map(|k| k as f64 / nb as f64).collect();
+            let ea = episode(seed, na, dim, &[(3, 4)]);
+            let mut eb = episode(seed ^ 0x5A5A, nb, dim, &[]);
+            for (from, to) in [(0, 0), (4, 5), (7, 2)] {
+                if from < na && to < nb {
+                    eb[to * dim..(to + 1) * dim].copy_from_slice(&ea[from * dim..(from + 1) * dim]);
+                }
+            }
+            let held = Embeddings::F32(ea.clone()).into_precision(Precision::F16);
+            let ea = if half_a { held.view().to_f32_vec() } else { ea };
+            let a = EpisodeView { embeddings: (&ea).into(), g: &ga, dim };
+            let a_held = if half_a { EpisodeView { embeddings: held.view(), ..a } } else { a };
+            let b = EpisodeView { embeddings: (&eb).into(), g: &gb, dim };
+            let Some(basis) = BoundBasis::fit(&[a, b], d, 1000) else {
+                return Ok(());
+            };
+            let (ra, rb) = (basis.rows(a_held.embeddings, dim), basis.rows(b.embeddings, dim));
+            let mp = MatchParams { tau: 0.3, keep, rho: keep, coverage_any: false, exact_scores: false };
+            let floors: Vec<f64> = (0..na)
+                .map(|i| match (floor_seed >> (i % 20)) & 3 {
+                    0 => f64::NEG_INFINITY,
+                    1 => keep + 0.02,
+                    _ => keep,
+                })
+                .collect();
+            let rows = from..from + len;
+            let floor = keep as f32 - nomination_margin(dim);
+            let mut bounded_all = Vec::new();
+            for kernel in Kernel::available() {
+                let mut scratch = PairScratch::with_kernel(kernel);
+                for defer_b in [false, true] {
+                    let plain = Wanted { a_above: Some(&floors), defer_b, bounds: None };
+                    let bounded = Wanted { bounds: Some((ra.view(), rb.view())), ..plain };
+                    let want = match_pair_rows_wanted(a_held, b, rows.clone(), &mp, plain, &mut scratch);
+                    let got = match_pair_rows_wanted(a_held, b, rows.clone(), &mp, bounded, &mut scratch);
+                    proptest::prop_assert_eq!(&got.a_in_b, &want.a_in_b, "{:?}", kernel);
+                    proptest::prop_assert_eq!(&got.b_in_a, &want.b_in_a, "{:?}", kernel);
+                    proptest::prop_assert_eq!(&got.b_deferred, &want.b_deferred, "{:?}", kernel);
+                    proptest::prop_assert!(got.computed_pairs <= want.computed_pairs);
+                    for (g, w) in got.a_best_band.iter().zip(&want.a_best_band).chain(got.b_best_band.iter().zip(&want.b_best_band)) {
+                        if *w >= floor {
+                            proptest::prop_assert_eq!(g, w, "a band maximum that reaches the floor");
+                        } else {
+                            proptest::prop_assert!(g <= w || *g < floor);
+                        }
+                    }
+                    if defer_b {
+                        bounded_all.push((kernel, got));
+                    }
+                }
+            }
+            // The fused kernels agree bit for bit on what they computed (GEMM sums in another
+            // order, within the margin, as without bounds).
+            let fused: Vec<&PairMatches> = bounded_all
+                .iter()
+                .filter(|(k, _)| *k != Kernel::Gemm)
+                .map(|(_, p)| p)
+                .collect();
+            for p in fused.windows(2) {
+                proptest::prop_assert_eq!(&p[0].a_best_band, &p[1].a_best_band);
+                proptest::prop_assert_eq!(&p[0].b_best_band, &p[1].b_best_band);
+            }
+        }
+    }
+
+    /// On frames like real ones (similar across episodes at the same progress, less so
+    /// across the band), the bounds skip most products at a high floor and none at a low one.
+    #[test]
+    fn bounds_skip_most_products_at_a_high_floor() {
+        use crate::correct::bound::BoundBasis;
+        use crate::synth::{generate, SynthConfig};
+        let eps: Vec<crate::model::Episode> = generate(&SynthConfig {
+            episodes: 8,
+            dim: 128,
+            frames: 60,
+            ..SynthConfig::default()
+        })
+        .into_iter()
+        .map(|r| crate::model::validate(r).expect("valid"))
+        .collect();
+        let gs: Vec<Vec<f64>> = eps.iter().map(crate::model::Episode::time_labels).collect();
+        let views: Vec<EpisodeView<'_>> = eps
+            .iter()
+            .zip(&gs)
+            .map(|(e, g)| EpisodeView {
+                embeddings: e.embeddings.view(),
+                g,
+                dim: e.dim,
+            })
+            .collect();
+        let basis = BoundBasis::fit(&views, 16, 10_000).expect("a basis");
+        let rows: Vec<_> = views
+            .iter()
+            .map(|v| basis.rows(v.embeddings, v.dim))
+            .collect();
+        for (keep, most) in [(0.9, true), (-1.0, false)] {
+            let mp = MatchParams {
+                tau: 0.2,
+                keep,
+                rho: keep,
+                coverage_any: false,
+                exact_scores: false,
+            };
+            let (mut plain, mut bounded) = (0u64, 0u64);
+            let mut s = PairScratch::default();
+            for a in 0..views.len() {
+                for b in a + 1..views.len() {
+                    let w = Wanted {
+                        a_above: None,
+                        defer_b: false,
+                        bounds: None,
+                    };
+                    let bw = Wanted {
+                        bounds: Some((rows[a].view(), rows[b].view())),
+                        ..w
+                    };
+                    let want = match_pair_wanted(views[a], views[b], &mp, w, &mut s);
+                    let got = match_pair_wanted(views[a], views[b], &mp, bw, &mut s);
+                    assert_eq!(got.a_in_b, want.a_in_b);
+                    assert_eq!(got.b_in_a, want.b_in_a);
+                    plain += want.computed_pairs;
+                    bounded += got.computed_pairs;
+                }
+            }
+            let share = bounded as f64 / plain as f64;
+            if most {
+                assert!(
+                    share < 0.5,
+                    "keep {keep}: {share:.3} of the products computed"
+                );
+            } else {
+                assert_eq!(bounded, plain, "keep {keep}: nothing can be skipped");
             }
         }
     }

@@ -129,6 +129,11 @@ pub struct Band<'s> {
     pub row_hi: &'s [usize],
     pub col_lo: &'s [usize],
     pub col_hi: &'s [usize],
+    /// Which products to compute, when not all in band: `need[s·na + i]` says whether row `i`
+    /// is computed against the columns of strip `s` (`s·NR ≤ j < (s+1)·NR`); the others are
+    /// stored as `-inf` and take no part in the maxima ([`super::bound::need_mask`]). Every
+    /// kernel computes exactly this set, so all give the same answers.
+    pub need: Option<&'s [bool]>,
 }
 
 /// Computes the in-band products of `a` (`na × dim`, row-major) and `b` (`nb × dim`) with
@@ -152,6 +157,12 @@ pub fn band_products(
     assert!(band.row_hi.len() == na && band.col_hi.len() == nb);
     // The AVX-512 kernel reads the rows of `a` the column bands name: they must exist.
     assert!(band.col_hi.iter().all(|&h| h <= na));
+    if let Some(need) = band.need {
+        assert!(
+            need.len() == nb.div_ceil(NR) * na && !full,
+            "one flag per row and strip"
+        );
+    }
     out.nbp = nb.div_ceil(NR) * NR;
     if out.sims.len() < na * out.nbp {
         out.sims.resize(na * out.nbp, 0.0);
@@ -165,7 +176,7 @@ pub fn band_products(
             prepare_lanes(out, band, na);
             // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked just above), and the buffer
             // lengths the kernel's pointer arithmetic relies on were asserted or sized above.
-            unsafe { avx512::run(a, b, dim, na, nb, full, out) };
+            unsafe { avx512::run(a, b, dim, na, nb, full, band.need, out) };
             fold_lanes(out, na);
         }
         #[cfg(target_arch = "x86_64")]
@@ -173,7 +184,7 @@ pub fn band_products(
             prepare_lanes(out, band, na);
             // SAFETY: the CPU has AVX2 and FMA (`detect` found at least them), and the buffer
             // lengths the kernel's pointer arithmetic relies on were asserted or sized above.
-            unsafe { avx2::run(a, b, dim, na, nb, full, out) };
+            unsafe { avx2::run(a, b, dim, na, nb, full, band.need, out) };
             fold_lanes(out, na);
         }
         _ => {
@@ -261,6 +272,19 @@ fn gemm_then_reduce(
         }
         i0 = i1;
     }
+    if let Some(need) = band.need {
+        for i in 0..na {
+            let (lo, hi) = (band.row_lo[i], band.row_hi[i]);
+            let mut j = lo;
+            while j < hi {
+                let end = ((j / NR + 1) * NR).min(hi);
+                if !need[(j / NR) * na + i] {
+                    out.sims[i * nbp + j..i * nbp + end].fill(f32::NEG_INFINITY);
+                }
+                j = end;
+            }
+        }
+    }
     // One pass down the rows: each row's best two directly, and the columns' running best two
     // updated branch-free along the row (contiguous, so it vectorises for the CPU found at run
     // time).
@@ -325,9 +349,9 @@ fn best_two(values: impl Iterator<Item = (usize, f32)>) -> (f32, f32, u32) {
 /// instruction set and the walk is written once.
 #[cfg(target_arch = "x86_64")]
 macro_rules! walk_band {
-    ($a:ident, $b:ident, $dim:ident, $na:ident, $nb:ident, $full:ident, $out:ident, $tile:ident) => {{
+    ($a:ident, $b:ident, $dim:ident, $na:ident, $nb:ident, $full:ident, $need:ident, $out:ident, $tile:ident) => {{
         use super::lanes::Running;
-        let (a, b, dim, na, nb, full, out) = ($a, $b, $dim, $na, $nb, $full, $out);
+        let (a, b, dim, na, nb, full, need, out) = ($a, $b, $dim, $na, $nb, $full, $need, $out);
         let nbp = out.nbp;
         let lines = dim.div_ceil(16);
         let stride_b = lines * 16;
@@ -342,6 +366,18 @@ macro_rules! walk_band {
             } else {
                 (out.col_lo[j0] as usize, out.col_hi[j0 + w - 1] as usize)
             };
+            // The rows of this strip to compute (all, without a mask). A strip none of whose
+            // rows is needed is neither copied nor walked.
+            let strip_need: Option<&[bool]> = need.map(|n| &n[(j0 / NR) * na..(j0 / NR + 1) * na]);
+            let skipped = _mm256_set1_ps(f32::NEG_INFINITY);
+            if strip_need.is_some_and(|n| !n[r0..r1].contains(&true)) {
+                for row in r0..r1 {
+                    _mm256_storeu_ps(out.sims.as_mut_ptr().add(row * nbp + j0), skipped);
+                }
+                // The strip's column maxima stay as reset: `-inf`.
+                j0 += w;
+                continue;
+            }
             // The strip's frames of `b`, copied to cache-line-aligned rows: they are read by
             // every tile down the strip, and unaligned they would cost two lines a load.
             for c in 0..w {
@@ -378,19 +414,29 @@ macro_rules! walk_band {
             );
             let mut i = r0;
             while i < r1 {
-                let h = MR.min(r1 - i);
-                let pa = a.as_ptr().add(i * dim);
-                let pb = out.strip.as_ptr().cast::<f32>();
-                let mut sums = [_mm256_setzero_ps(); MR];
                 for _ in 0..8 {
                     if fetch < fetch_end {
                         _mm_prefetch::<_MM_HINT_T1>(b_bytes.add(fetch).cast());
                         fetch += 64;
                     }
                 }
+                // A tile starts at a row that is needed, so skipped rows cost a store each.
+                if strip_need.is_some_and(|n| !n[i]) {
+                    _mm256_storeu_ps(out.sims.as_mut_ptr().add(i * nbp + j0), skipped);
+                    i += 1;
+                    continue;
+                }
+                let h = MR.min(r1 - i);
+                let pa = a.as_ptr().add(i * dim);
+                let pb = out.strip.as_ptr().cast::<f32>();
+                let mut sums = [_mm256_setzero_ps(); MR];
                 $tile(h, w, pa, pb, stride_b, dim, &mut sums);
                 for (r, &s) in sums.iter().enumerate().take(h) {
                     let row = i + r;
+                    if strip_need.is_some_and(|n| !n[row]) {
+                        _mm256_storeu_ps(out.sims.as_mut_ptr().add(row * nbp + j0), skipped);
+                        continue;
+                    }
                     let iv = _mm256_set1_epi32(row as i32);
                     // In band: col_lo[j] ≤ row < col_hi[j].
                     let inside =
@@ -476,8 +522,9 @@ mod avx512 {
     /// The CPU must have AVX-512F, AVX2 and FMA; `a.len() == na·dim`, `b.len() == nb·dim`,
     /// `out.sims.len() ≥ na·out.nbp`, `out.nbp` is `nb` rounded up to `NR`, the lane buffers
     /// hold `na·NR` entries and `out.col_lo/col_hi` hold `nbp` entries whose values are
-    /// row bounds within `[0, na]`.
+    /// row bounds within `[0, na]`; `need`, when given, holds `(nbp / NR)·na` flags.
     #[target_feature(enable = "avx512f,avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn run(
         a: &[f32],
         b: EmbRef<'_>,
@@ -485,9 +532,10 @@ mod avx512 {
         na: usize,
         nb: usize,
         full: bool,
+        need: Option<&[bool]>,
         out: &mut Products,
     ) {
-        walk_band!(a, b, dim, na, nb, full, out, tile_dispatch);
+        walk_band!(a, b, dim, na, nb, full, need, out, tile_dispatch);
     }
 
     /// Picks the tile shape's monomorphised kernel.
@@ -781,6 +829,7 @@ mod avx2 {
     /// # Safety
     /// The CPU must have AVX2 and FMA; the buffers as [`super::avx512::run`] requires.
     #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn run(
         a: &[f32],
         b: EmbRef<'_>,
@@ -788,9 +837,10 @@ mod avx2 {
         na: usize,
         nb: usize,
         full: bool,
+        need: Option<&[bool]>,
         out: &mut Products,
     ) {
-        walk_band!(a, b, dim, na, nb, full, out, tile_dispatch);
+        walk_band!(a, b, dim, na, nb, full, need, out, tile_dispatch);
     }
 
     /// Picks the tile shape's monomorphised kernel.

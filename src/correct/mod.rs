@@ -12,6 +12,7 @@
 //! episode at a time through [`exact::match_pair`] and [`matches::MatchState`].
 
 pub mod advantage;
+pub mod bound;
 pub mod diagnostics;
 pub mod exact;
 pub mod kernel;

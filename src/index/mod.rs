@@ -761,9 +761,15 @@ fn build_band(params: &IndexParams, table: &VectorTable, frames: Vec<IndexedFram
 
 /// Fits a projection on an even sample of at most `params.fit_frames` frames of `views`.
 pub fn fit_projection(views: &[EpisodeView<'_>], params: &IndexParams) -> Projection {
+    fit_on_sample(views, params.fit_frames, params.proj_dim)
+}
+
+/// The top `out_dim` principal directions of an even sample of at most `fit_frames`
+/// frames of `views` (see [`Projection::fit`]).
+pub fn fit_on_sample(views: &[EpisodeView<'_>], fit_frames: usize, out_dim: usize) -> Projection {
     let dim = views.first().map_or(0, |v| v.dim);
     let total: usize = views.iter().map(|v| v.len()).sum();
-    let step = total.div_ceil(params.fit_frames.max(1)).max(1);
+    let step = total.div_ceil(fit_frames.max(1)).max(1);
     let mut sample = Vec::with_capacity(total.div_ceil(step) * dim);
     let mut i = 0usize;
     for v in views {
@@ -776,7 +782,7 @@ pub fn fit_projection(views: &[EpisodeView<'_>], params: &IndexParams) -> Projec
             i += 1;
         }
     }
-    Projection::fit(&sample, dim, params.proj_dim)
+    Projection::fit(&sample, dim, out_dim)
 }
 
 /// The episode pairs `(a, b, rows)`, `a < b`, that the `hnsw` engine matches for a task
