@@ -14,6 +14,7 @@ use std::collections::HashSet;
 
 use serde::Serialize;
 
+use crate::bench_scale::percentile;
 use crate::config::Config;
 use crate::corpus::{self, CorpusOptions, TaskSnapshot};
 use crate::correct::exact::{match_pair, EpisodeView, MatchParams, PairScratch};
@@ -174,13 +175,6 @@ pub fn audit_task(
     }
     err.sort_by(f64::total_cmp);
     let frames = err.len();
-    let at = |q: f64| {
-        if frames == 0 {
-            0.0
-        } else {
-            err[((frames as f64 * q).ceil() as usize).clamp(1, frames) - 1]
-        }
-    };
     Ok(TaskAudit {
         task: task.task.clone(),
         engine: task.stats.engine.clone(),
@@ -190,7 +184,7 @@ pub fn audit_task(
         frames_audited: frames,
         pairs: pairs.len() as u64,
         mae: err.iter().sum::<f64>() / frames.max(1) as f64,
-        p99_abs_error: at(0.99),
+        p99_abs_error: percentile(&err, 0.99),
         max_abs_error: err.last().copied().unwrap_or(0.0),
         share_over_0_01: err.iter().filter(|&&x| x > 0.01).count() as f64 / frames.max(1) as f64,
         worst_episode: worst,
