@@ -27,15 +27,6 @@ use crate::model::Params;
 pub enum AuditError {
     #[error("the audit compares plain similarities: refine options center, whiten and rho_quantile are not supported")]
     Refine,
-    #[error(
-        "task {task:?}: episode {episode:?} has {dim}-d embeddings, the task's first {first}-d"
-    )]
-    Dim {
-        task: String,
-        episode: String,
-        dim: usize,
-        first: usize,
-    },
     #[error("cannot start {0} audit threads: {1}")]
     Threads(usize, String),
     #[error("{0}")]
@@ -97,16 +88,8 @@ pub fn audit_task(
     }
     let mut entries: Vec<_> = task.labels.values().collect();
     entries.sort_by_key(|e| e.seq);
-    if let Some(first) = entries.first().map(|e| e.episode.dim) {
-        if let Some(e) = entries.iter().find(|e| e.episode.dim != first) {
-            return Err(AuditError::Dim {
-                task: task.task.clone(),
-                episode: e.episode.id.clone(),
-                dim: e.episode.dim,
-                first,
-            });
-        }
-    }
+    // One dimension per task: ingest refuses a second (`check_task_dim`), and the corpus
+    // has matched every pair of these episodes before its snapshot exists.
     let n = entries.len();
     let g: Vec<Vec<f64>> = entries.iter().map(|e| e.episode.time_labels()).collect();
     let views: Vec<EpisodeView<'_>> = entries
