@@ -214,3 +214,86 @@ pub fn audit_data_dir(
     let _ = writer.join();
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{validate, Episode, Refine};
+    use crate::store::{content_hash, Store};
+    use crate::synth::{generate, SynthConfig};
+
+    /// A published task of `n` synthetic episodes served by the exact engine, from a store
+    /// in a fresh directory (kept alive by the returned guard).
+    fn exact_task(n: usize) -> (tempfile::TempDir, std::sync::Arc<TaskSnapshot>) {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let episodes: Vec<Episode> = generate(&SynthConfig {
+            episodes: n,
+            frames: 10,
+            dim: 8,
+            seed: 7,
+            ..SynthConfig::default()
+        })
+        .into_iter()
+        .map(|r| validate(r).expect("valid synthetic episode"))
+        .collect();
+        {
+            let mut s = Store::open(tmp.path()).expect("open store").store;
+            let batch: Vec<(&Episode, u64)> =
+                episodes.iter().map(|e| (e, content_hash(e))).collect();
+            s.ingest(&batch, 1).expect("store episodes");
+        }
+        let opts = CorpusOptions::from_config(&Config::default());
+        let opened = Store::open(tmp.path()).expect("reopen store");
+        let (handle, writer, _) = corpus::start(opened, opts).expect("start corpus");
+        let task = std::sync::Arc::clone(&handle.latest().tasks["default"]);
+        drop(handle);
+        let _ = writer.join();
+        (tmp, task)
+    }
+
+    #[test]
+    fn audit_of_exact_labels_finds_no_error() {
+        let (_tmp, task) = exact_task(5);
+        let params = CorpusOptions::from_config(&Config::default()).params;
+        let a = audit_task(&task, &params, 2, 1).expect("audit");
+        assert_eq!((a.episodes, a.episodes_audited), (5, 2));
+        // Each audited episode against the 4 others, the pair of the two audited once.
+        assert_eq!(a.pairs, 7);
+        assert!(a.frames_audited > 0);
+        assert_eq!((a.mae, a.p99_abs_error, a.max_abs_error), (0.0, 0.0, 0.0));
+    }
+
+    #[test]
+    fn audit_refuses_refine_options() {
+        let (_tmp, task) = exact_task(2);
+        let plain = CorpusOptions::from_config(&Config::default()).params;
+        let refined = [
+            Refine {
+                center: true,
+                ..Refine::default()
+            },
+            Refine {
+                whiten: true,
+                ..Refine::default()
+            },
+            Refine {
+                rho_quantile: Some(0.9),
+                ..Refine::default()
+            },
+        ];
+        for refine in refined {
+            let params = Params { refine, ..plain };
+            assert!(
+                matches!(audit_task(&task, &params, 2, 1), Err(AuditError::Refine)),
+                "{refine:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn spread_is_even_and_takes_all_when_asked_for_more() {
+        assert_eq!(spread(30, 5), vec![3, 9, 15, 21, 27]);
+        assert_eq!(spread(3, 16), vec![0, 1, 2]);
+        assert_eq!(spread(4, 2), vec![1, 3]);
+    }
+}
