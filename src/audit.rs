@@ -14,6 +14,7 @@ use std::collections::HashSet;
 
 use serde::Serialize;
 
+use crate::bench_scale::percentile;
 use crate::config::Config;
 use crate::corpus::{self, CorpusOptions, TaskSnapshot};
 use crate::correct::exact::{match_pair, EpisodeView, MatchParams, PairScratch};
@@ -26,15 +27,6 @@ use crate::model::Params;
 pub enum AuditError {
     #[error("the audit compares plain similarities: refine options center, whiten and rho_quantile are not supported")]
     Refine,
-    #[error(
-        "task {task:?}: episode {episode:?} has {dim}-d embeddings, the task's first {first}-d"
-    )]
-    Dim {
-        task: String,
-        episode: String,
-        dim: usize,
-        first: usize,
-    },
     #[error("cannot start {0} audit threads: {1}")]
     Threads(usize, String),
     #[error("{0}")]
@@ -96,16 +88,8 @@ pub fn audit_task(
     }
     let mut entries: Vec<_> = task.labels.values().collect();
     entries.sort_by_key(|e| e.seq);
-    if let Some(first) = entries.first().map(|e| e.episode.dim) {
-        if let Some(e) = entries.iter().find(|e| e.episode.dim != first) {
-            return Err(AuditError::Dim {
-                task: task.task.clone(),
-                episode: e.episode.id.clone(),
-                dim: e.episode.dim,
-                first,
-            });
-        }
-    }
+    // One dimension per task: ingest refuses a second (`check_task_dim`), and the corpus
+    // has matched every pair of these episodes before its snapshot exists.
     let n = entries.len();
     let g: Vec<Vec<f64>> = entries.iter().map(|e| e.episode.time_labels()).collect();
     let views: Vec<EpisodeView<'_>> = entries
@@ -174,13 +158,6 @@ pub fn audit_task(
     }
     err.sort_by(f64::total_cmp);
     let frames = err.len();
-    let at = |q: f64| {
-        if frames == 0 {
-            0.0
-        } else {
-            err[((frames as f64 * q).ceil() as usize).clamp(1, frames) - 1]
-        }
-    };
     Ok(TaskAudit {
         task: task.task.clone(),
         engine: task.stats.engine.clone(),
@@ -190,7 +167,7 @@ pub fn audit_task(
         frames_audited: frames,
         pairs: pairs.len() as u64,
         mae: err.iter().sum::<f64>() / frames.max(1) as f64,
-        p99_abs_error: at(0.99),
+        p99_abs_error: percentile(&err, 0.99),
         max_abs_error: err.last().copied().unwrap_or(0.0),
         share_over_0_01: err.iter().filter(|&&x| x > 0.01).count() as f64 / frames.max(1) as f64,
         worst_episode: worst,
@@ -236,4 +213,87 @@ pub fn audit_data_dir(
     drop(handle);
     let _ = writer.join();
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{validate, Episode, Refine};
+    use crate::store::{content_hash, Store};
+    use crate::synth::{generate, SynthConfig};
+
+    /// A published task of `n` synthetic episodes served by the exact engine, from a store
+    /// in a fresh directory (kept alive by the returned guard).
+    fn exact_task(n: usize) -> (tempfile::TempDir, std::sync::Arc<TaskSnapshot>) {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let episodes: Vec<Episode> = generate(&SynthConfig {
+            episodes: n,
+            frames: 10,
+            dim: 8,
+            seed: 7,
+            ..SynthConfig::default()
+        })
+        .into_iter()
+        .map(|r| validate(r).expect("valid synthetic episode"))
+        .collect();
+        {
+            let mut s = Store::open(tmp.path()).expect("open store").store;
+            let batch: Vec<(&Episode, u64)> =
+                episodes.iter().map(|e| (e, content_hash(e))).collect();
+            s.ingest(&batch, 1).expect("store episodes");
+        }
+        let opts = CorpusOptions::from_config(&Config::default());
+        let opened = Store::open(tmp.path()).expect("reopen store");
+        let (handle, writer, _) = corpus::start(opened, opts).expect("start corpus");
+        let task = std::sync::Arc::clone(&handle.latest().tasks["default"]);
+        drop(handle);
+        let _ = writer.join();
+        (tmp, task)
+    }
+
+    #[test]
+    fn audit_of_exact_labels_finds_no_error() {
+        let (_tmp, task) = exact_task(5);
+        let params = CorpusOptions::from_config(&Config::default()).params;
+        let a = audit_task(&task, &params, 2, 1).expect("audit");
+        assert_eq!((a.episodes, a.episodes_audited), (5, 2));
+        // Each audited episode against the 4 others, the pair of the two audited once.
+        assert_eq!(a.pairs, 7);
+        assert!(a.frames_audited > 0);
+        assert_eq!((a.mae, a.p99_abs_error, a.max_abs_error), (0.0, 0.0, 0.0));
+    }
+
+    #[test]
+    fn audit_refuses_refine_options() {
+        let (_tmp, task) = exact_task(2);
+        let plain = CorpusOptions::from_config(&Config::default()).params;
+        let refined = [
+            Refine {
+                center: true,
+                ..Refine::default()
+            },
+            Refine {
+                whiten: true,
+                ..Refine::default()
+            },
+            Refine {
+                rho_quantile: Some(0.9),
+                ..Refine::default()
+            },
+        ];
+        for refine in refined {
+            let params = Params { refine, ..plain };
+            assert!(
+                matches!(audit_task(&task, &params, 2, 1), Err(AuditError::Refine)),
+                "{refine:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn spread_is_even_and_takes_all_when_asked_for_more() {
+        assert_eq!(spread(30, 5), vec![3, 9, 15, 21, 27]);
+        assert_eq!(spread(3, 16), vec![0, 1, 2]);
+        assert_eq!(spread(4, 2), vec![1, 3]);
+    }
 }
