@@ -650,25 +650,25 @@ impl TaskIndex {
             self.proj.project(&view.embeddings.f32(), &mut y);
             &y
         };
-        let mut queries: Vec<usize> = (0..n).step_by(self.params.query_stride).collect();
-        if n > 0 && queries.last() != Some(&(n - 1)) {
-            queries.push(n - 1);
-        }
+        let queries = query_frames(n, self.params.query_stride);
         let p = self.proj.out_dim;
         let found: Vec<Vec<Slot>> = queries
             .par_iter()
             .map(|&k| self.nominate(&y[k * p..(k + 1) * p], view.g[k]))
             .collect();
-        // Per nominated episode: the first and last query frame that nominated it, how many
-        // did, and its best rank among a query's nominations.
-        let mut span: HashMap<Slot, (usize, usize, usize, usize)> = HashMap::new();
+        let mut span: HashMap<Slot, Nominated> = HashMap::new();
         for (&q, slots) in queries.iter().zip(&found) {
             for (rank, &s) in slots.iter().enumerate() {
-                let e = span.entry(s).or_insert((q, q, 0, rank));
-                e.0 = e.0.min(q);
-                e.1 = e.1.max(q);
-                e.2 += 1;
-                e.3 = e.3.min(rank);
+                let e = span.entry(s).or_insert(Nominated {
+                    first: q,
+                    last: q,
+                    times: 0,
+                    best_rank: rank,
+                });
+                e.first = e.first.min(q);
+                e.last = e.last.max(q);
+                e.times += 1;
+                e.best_rank = e.best_rank.min(rank);
             }
         }
         let r = self.params.match_radius;
@@ -676,9 +676,9 @@ impl TaskIndex {
         let nominated = span.len();
         let mut out: Vec<Candidate> = span
             .into_iter()
-            .filter(|&(_, (_, _, times, best))| times >= min || best < sure)
-            .map(|(slot, (first, last, _, _))| {
-                let (from, to) = (view.g[first] - r, view.g[last] + r);
+            .filter(|(_, e)| e.times >= min || e.best_rank < sure)
+            .map(|(slot, e)| {
+                let (from, to) = (view.g[e.first] - r, view.g[e.last] + r);
                 let lo = view.g.partition_point(|&x| x < from);
                 let hi = lo + view.g[lo..].partition_point(|&x| x <= to);
                 Candidate { slot, rows: lo..hi }
@@ -747,6 +747,26 @@ impl TaskIndex {
         ranked.truncate(c);
         ranked.into_iter().map(|(s, _)| s).collect()
     }
+}
+
+/// An earlier episode as a new one's query frames nominated it.
+struct Nominated {
+    /// The first and last query frame that nominated it.
+    first: usize,
+    last: usize,
+    /// How many query frames did.
+    times: usize,
+    /// Its best rank among one query's nominations.
+    best_rank: usize,
+}
+
+/// The query frames of an `n`-frame episode: every `stride`-th, and the last.
+fn query_frames(n: usize, stride: usize) -> Vec<usize> {
+    let mut queries: Vec<usize> = (0..n).step_by(stride.max(1)).collect();
+    if n > 0 && queries.last() != Some(&(n - 1)) {
+        queries.push(n - 1);
+    }
+    queries
 }
 
 /// A band's graph over `frames`, in order (their rows are in `table`).
@@ -878,6 +898,15 @@ mod tests {
         );
     }
 
+    #[test]
+    fn query_frames_are_every_strideth_and_the_last() {
+        assert_eq!(query_frames(7, 3), [0, 3, 6]);
+        assert_eq!(query_frames(8, 3), [0, 3, 6, 7]);
+        assert_eq!(query_frames(1, 3), [0]);
+        assert_eq!(query_frames(4, 1), [0, 1, 2, 3]);
+        assert!(query_frames(0, 3).is_empty());
+    }
+
     /// With `min_nominations = k` and `sure_rank = r`, the candidates are the episodes that
     /// at least `k` query frames nominate or one ranks among its first `r` (each query's
     /// nominations taken on their own), so raising `k` only ever drops candidates, and
@@ -904,14 +933,9 @@ mod tests {
         let mut dropped = [0usize; 3];
         for s in 30..40 {
             let v = view(s);
-            let n = v.len();
-            let mut queries: Vec<usize> = (0..n).step_by(base.query_stride).collect();
-            if queries.last() != Some(&(n - 1)) {
-                queries.push(n - 1);
-            }
             // Per nominated episode: how many queries nominated it, its best rank.
             let mut seen: HashMap<Slot, (usize, usize)> = HashMap::new();
-            for &q in &queries {
+            for q in query_frames(v.len(), base.query_stride) {
                 let y = v.embeddings.f32();
                 let found = index.nominate(&y[q * v.dim..(q + 1) * v.dim], v.g[q]);
                 for (rank, slot) in found.into_iter().enumerate() {
