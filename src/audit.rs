@@ -35,6 +35,8 @@ pub enum AuditError {
     Store(#[from] crate::store::StoreError),
     #[error("{dir}: no episodes are stored there")]
     Empty { dir: String },
+    #[error("{dir}: no such data directory (the audit reads a corpus and creates none)")]
+    NoDir { dir: String },
     #[error("no task {task:?}; the corpus holds {known}")]
     NoTask { task: String, known: String },
 }
@@ -187,6 +189,12 @@ pub fn audit_data_dir(
 ) -> Result<Vec<TaskAudit>, AuditError> {
     let opts = CorpusOptions::from_config(config);
     let dir = &config.server.data_dir;
+    // Opening a store creates it: a mistyped path would leave an empty one behind.
+    if !dir.is_dir() {
+        return Err(AuditError::NoDir {
+            dir: dir.display().to_string(),
+        });
+    }
     let opened = crate::store::Store::open_at(dir, opts.vectors)?;
     if opened.episodes.is_empty() {
         return Err(AuditError::Empty {

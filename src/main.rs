@@ -765,9 +765,9 @@ fn run(cli: Cli) -> Result<()> {
             let audits =
                 urvc::audit::audit_data_dir(&cfg, a.task.as_deref(), a.episodes).map_err(|e| {
                     match e {
-                        urvc::audit::AuditError::Store(_) | urvc::audit::AuditError::Corpus(_) => {
-                            anyhow::Error::new(e)
-                        }
+                        urvc::audit::AuditError::Store(_)
+                        | urvc::audit::AuditError::Corpus(_)
+                        | urvc::audit::AuditError::Threads(..) => anyhow::Error::new(e),
                         other => BadInput(other.to_string()).into(),
                     }
                 })?;

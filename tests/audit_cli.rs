@@ -158,3 +158,17 @@ fn a_config_with_refine_options_is_refused_by_the_key() {
         refused(&audit(&data, &["--config", &cfg_arg]), &[key]);
     }
 }
+
+/// A data directory that does not exist is refused by name and not created: opening a store
+/// creates it, and a mistyped path must not leave an empty corpus behind.
+#[test]
+fn a_missing_data_directory_is_refused_and_not_created() {
+    let tmp = tempdir();
+    let data = tmp.path().join("no-such-dir");
+    let out = audit(&data, &[]);
+    refused(
+        &out,
+        &[&data.display().to_string(), "no such data directory"],
+    );
+    assert!(!data.exists(), "the refusal must not create the directory");
+}
