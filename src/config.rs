@@ -9,7 +9,7 @@
 //! `URVC_CORS_ORIGINS` (comma-separated), `URVC_ENGINE`, `URVC_AUTO_SWITCH_FRAMES`,
 //! `URVC_CHECKPOINT_EVERY`, `URVC_TAU`,
 //! `URVC_RHO`, `URVC_TOP_M` (`none` for uncapped), `URVC_HORIZON`, `URVC_POSITIVE_FRAC`,
-//! `URVC_THREADS`; for recordings `URVC_MAX_RECORDING_BYTES`, `URVC_TOPICS` (comma-separated),
+//! `URVC_THREADS`, `URVC_VECTORS`, `URVC_BOUND_DIM`; for recordings `URVC_MAX_RECORDING_BYTES`, `URVC_TOPICS` (comma-separated),
 //! `URVC_FPS`, `URVC_THUMBNAIL_SIZE`, and of the `[encoder]` section `URVC_MODEL` (which creates
 //! the section with SigLIP-2 defaults when the file has none) and `URVC_ORT_LIB`; the encoder's
 //! other keys and the hnsw engine's `[engine.index]` keys are set in the file.
@@ -159,8 +159,9 @@ pub struct EngineConfig {
     /// episode rounded once where it enters, see [`crate::vectors`]).
     pub vectors: crate::vectors::Precision,
     /// With hnsw/auto: directions of the bounds that let a write skip the similarity
-    /// products that cannot reach the keep floor (0: compute them all). Labels are the same
-    /// either way; it costs `2·bound_dim + 8` bytes per stored frame.
+    /// products that cannot reach the keep floor (0, or not below the embedding dimension:
+    /// compute them all). Labels are the same either way; it costs `2·bound_dim + 8` bytes
+    /// per stored frame.
     pub bound_dim: usize,
 }
 
@@ -380,6 +381,9 @@ impl Config {
         if let Some(v) = env("URVC_THREADS") {
             e.threads = parse("URVC_THREADS", &v)?;
         }
+        if let Some(v) = env("URVC_BOUND_DIM") {
+            e.bound_dim = parse("URVC_BOUND_DIM", &v)?;
+        }
         if let Some(v) = env("URVC_VECTORS") {
             e.vectors = parse("URVC_VECTORS", &v)?;
         }
@@ -591,6 +595,25 @@ mod tests {
         std::fs::write(&path, "[encoder]\nmodel = \"a.onnx\"\nmodle = 1\n").unwrap();
         let err = Config::load(Some(&path), |_| None, &Overrides::default()).unwrap_err();
         assert!(err.to_string().contains("modle"), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// `engine.bound_dim` from the file and `URVC_BOUND_DIM`, and a bad value named.
+    #[test]
+    fn bound_dim_comes_from_file_and_env() {
+        let dir = std::env::temp_dir().join(format!("urvc-config-bound-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("c.toml");
+        assert_eq!(Config::default().engine.bound_dim, DEFAULT_BOUND_DIM);
+        std::fs::write(&path, "[engine]\nbound_dim = 0\n").unwrap();
+        let c = Config::load(Some(&path), |_| None, &Overrides::default()).unwrap();
+        assert_eq!(c.engine.bound_dim, 0);
+        let env = |k: &str| (k == "URVC_BOUND_DIM").then(|| "32".to_string());
+        let c = Config::load(Some(&path), env, &Overrides::default()).unwrap();
+        assert_eq!(c.engine.bound_dim, 32, "the environment overrides the file");
+        let env = |k: &str| (k == "URVC_BOUND_DIM").then(|| "-1".to_string());
+        let err = Config::load(None, env, &Overrides::default()).unwrap_err();
+        assert!(err.to_string().contains("URVC_BOUND_DIM"), "{err}");
         std::fs::remove_dir_all(&dir).ok();
     }
 
