@@ -97,11 +97,7 @@ pub fn audit_task(
     let views: Vec<EpisodeView<'_>> = entries
         .iter()
         .zip(&g)
-        .map(|(e, g)| EpisodeView {
-            embeddings: e.episode.embeddings.view(),
-            g,
-            dim: e.episode.dim,
-        })
+        .map(|(e, g)| EpisodeView::of(&e.episode, g))
         .collect();
     let audited = spread(n, sample);
     let is_audited: HashSet<usize> = audited.iter().copied().collect();

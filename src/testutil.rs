@@ -15,3 +15,24 @@ pub(crate) fn uniform_f32(x: u64) -> impl FnMut() -> f32 {
     let mut next = xorshift(x);
     move || (next() >> 40) as f32 / (1u64 << 24) as f32 - 0.5
 }
+
+/// `episodes` synthetic episodes (default knobs) of about `frames` frames in `dim`
+/// dimensions, validated, and their time labels.
+pub(crate) fn synth_corpus(
+    episodes: usize,
+    dim: usize,
+    frames: usize,
+) -> (Vec<crate::model::Episode>, Vec<Vec<f64>>) {
+    use crate::synth::{generate, SynthConfig};
+    let eps: Vec<crate::model::Episode> = generate(&SynthConfig {
+        episodes,
+        dim,
+        frames,
+        ..SynthConfig::default()
+    })
+    .into_iter()
+    .map(|r| crate::model::validate(r).expect("synthetic episodes are valid"))
+    .collect();
+    let g = eps.iter().map(crate::model::Episode::time_labels).collect();
+    (eps, g)
+}

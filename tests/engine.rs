@@ -410,11 +410,7 @@ fn match_state_grows_and_shrinks_to_the_batch_answer() {
         let views: Vec<EpisodeView<'_>> = corpus
             .iter()
             .zip(&g)
-            .map(|(e, g)| EpisodeView {
-                embeddings: e.embeddings.view(),
-                g,
-                dim: e.dim,
-            })
+            .map(|(e, g)| EpisodeView::of(e, g))
             .collect();
         let mut state = MatchState::default();
         let mut scratch = PairScratch::default();

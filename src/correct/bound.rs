@@ -266,21 +266,9 @@ pub fn need_mask(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::{validate, Episode};
-    use crate::synth::{generate, SynthConfig};
 
-    fn corpus(episodes: usize, dim: usize) -> (Vec<Episode>, Vec<Vec<f64>>) {
-        let eps: Vec<Episode> = generate(&SynthConfig {
-            episodes,
-            dim,
-            frames: 30,
-            ..SynthConfig::default()
-        })
-        .into_iter()
-        .map(|r| validate(r).expect("synthetic episodes are valid"))
-        .collect();
-        let g = eps.iter().map(Episode::time_labels).collect();
-        (eps, g)
+    fn corpus(episodes: usize, dim: usize) -> (Vec<crate::model::Episode>, Vec<Vec<f64>>) {
+        crate::testutil::synth_corpus(episodes, dim, 30)
     }
 
     fn dot(a: &[f32], b: &[f32]) -> f64 {
@@ -356,11 +344,7 @@ mod tests {
         let views: Vec<EpisodeView<'_>> = eps
             .iter()
             .zip(&g)
-            .map(|(e, g)| EpisodeView {
-                embeddings: e.embeddings.view(),
-                g,
-                dim: e.dim,
-            })
+            .map(|(e, g)| EpisodeView::of(e, g))
             .collect();
         let basis = BoundBasis::fit(&views, 8, 10_000).expect("a basis");
         let (ra, rb) = (

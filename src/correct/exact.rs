@@ -30,6 +30,15 @@ pub struct EpisodeView<'a> {
 }
 
 impl<'a> EpisodeView<'a> {
+    /// The view of episode `e` with its time labels `g`.
+    pub fn of(e: &'a crate::model::Episode, g: &'a [f64]) -> Self {
+        EpisodeView {
+            embeddings: e.embeddings.view(),
+            g,
+            dim: e.dim,
+        }
+    }
+
     /// Number of frames.
     pub fn len(&self) -> usize {
         self.g.len()
@@ -1130,25 +1139,11 @@ mod tests {
     #[test]
     fn bounds_skip_most_products_at_a_high_floor() {
         use crate::correct::bound::BoundBasis;
-        use crate::synth::{generate, SynthConfig};
-        let eps: Vec<crate::model::Episode> = generate(&SynthConfig {
-            episodes: 8,
-            dim: 128,
-            frames: 60,
-            ..SynthConfig::default()
-        })
-        .into_iter()
-        .map(|r| crate::model::validate(r).expect("valid"))
-        .collect();
-        let gs: Vec<Vec<f64>> = eps.iter().map(crate::model::Episode::time_labels).collect();
+        let (eps, gs) = crate::testutil::synth_corpus(8, 128, 60);
         let views: Vec<EpisodeView<'_>> = eps
             .iter()
             .zip(&gs)
-            .map(|(e, g)| EpisodeView {
-                embeddings: e.embeddings.view(),
-                g,
-                dim: e.dim,
-            })
+            .map(|(e, g)| EpisodeView::of(e, g))
             .collect();
         let basis = BoundBasis::fit(&views, 16, 10_000).expect("a basis");
         let rows: Vec<_> = views
