@@ -134,12 +134,23 @@ pub fn bench_scale(
         speed_jitter: 0.0,
         ..SynthConfig::default()
     };
+    // The episodes are generated and validated on a thread of their own, one ahead of the
+    // writer, as rigs produce theirs while the service works: the stream's wall time is then
+    // the service's, not the generator's.
+    let (tx, rx) = std::sync::mpsc::sync_channel(1);
+    let producer = std::thread::spawn(move || {
+        for rec in generate_iter(&synth) {
+            if tx.send(validate(rec).map_err(|e| e.to_string())).is_err() {
+                break;
+            }
+        }
+    });
     let t0 = Instant::now();
     let mut times: Vec<f64> = Vec::with_capacity(cfg.episodes);
     let mut frames = 0usize;
     let mut points = Vec::new();
-    for (i, rec) in generate_iter(&synth).enumerate() {
-        let e = validate(rec).map_err(|e| e.to_string())?;
+    for (i, made) in rx.iter().enumerate() {
+        let e = made?;
         frames += e.len();
         let t = Instant::now();
         rt.block_on(handle.ingest(vec![(e, None)]))
@@ -182,6 +193,9 @@ pub fn bench_scale(
         }
     }
     let total_seconds = t0.elapsed().as_secs_f64();
+    if producer.join().is_err() {
+        return Err("the episode generator panicked".into());
+    }
     let t = Instant::now();
     drop(handle);
     let _ = writer.join();

@@ -193,11 +193,15 @@ fn served_hnsw_labels_equal_batch_and_deletion_leaves_no_trace() {
     let (s, v) = server.post_ndjson(&all[..4].iter().collect::<Vec<_>>());
     assert_eq!(s, 201, "{v}");
     assert_eq!(engine_of(&server), "exact", "below the switch size");
-    for r in &all[4..35] {
+    for r in &all[4..31] {
         let (s, v) = server.post_one(r);
         assert_eq!(s, 201, "{v}");
     }
     assert_eq!(engine_of(&server), "hnsw", "past the switch size");
+    // A write of several episodes: each must be in the graphs before the next is matched
+    // (a write's inserts are deferred to run beside its relabelling), as in batch.
+    let (s, v) = server.post_ndjson(&all[31..35].iter().collect::<Vec<_>>());
+    assert_eq!(s, 201, "{v}");
     let order: Vec<String> = all[..35].iter().map(|r| r.episode_id.clone()).collect();
     {
         let recs: Vec<_> = all[..35].iter().collect();

@@ -794,6 +794,15 @@ impl Member {
         }
     }
 
+    /// Its frames as the graphs and the pair engine read them.
+    fn index_view(&self) -> EpisodeView<'_> {
+        EpisodeView {
+            embeddings: self.episode.embeddings.view(),
+            g: &self.g,
+            dim: self.episode.dim,
+        }
+    }
+
     /// A member whose labels are not computed yet (its frames are then marked dirty).
     fn new(stored: StoredEpisode) -> Self {
         let info = Arc::new(info_of(&stored));
@@ -877,6 +886,10 @@ struct TaskState {
     truth_ranks: Option<metrics::TruthRanks>,
     /// With the index and `bound_dim`: the bound basis and each live episode's bound rows.
     bounds: Option<TaskBounds>,
+    /// Episodes added but not yet put in the graphs: a write's own episode goes in while its
+    /// labels are computed ([`Writer::publish`]); everything else that reads the graphs puts
+    /// them in first ([`TaskState::index_pending`]).
+    unindexed: Vec<Slot>,
 }
 
 /// A task's bounds on similarities ([`crate::correct::bound`]).
@@ -895,6 +908,7 @@ impl TaskState {
     /// representative (the others keep their order) and is marked dirty; its graph points
     /// become tombstones. Returns its member, if it was still there.
     fn forget(&mut self, slot: Slot) -> Option<Member> {
+        self.index_pending();
         for (other, frames) in self.kept.iter_mut().enumerate() {
             if other as Slot == slot {
                 continue;
@@ -972,6 +986,18 @@ impl TaskState {
         self.bounds = bounds;
     }
 
+    /// Puts the episodes added since the last write in the graphs.
+    fn index_pending(&mut self) {
+        let pending = std::mem::take(&mut self.unindexed);
+        if let Some(index) = self.index.as_mut() {
+            for slot in pending {
+                if let Some(m) = self.members.get(slot as usize).and_then(Option::as_ref) {
+                    index.insert_episode(slot, m.index_view(), Some(&m.episode));
+                }
+            }
+        }
+    }
+
     /// Swaps in the band graphs rebuilt in the background since the last write.
     fn poll_rebuilds(&mut self) {
         if let Some(index) = self.index.as_mut() {
@@ -1036,6 +1062,9 @@ impl Writer {
     /// Checkpoints the hnsw engine's state (nothing with the exact engine). A failure is
     /// logged and costs only the next start's time: the checkpoint is derived data.
     fn checkpoint(&mut self) {
+        for ts in self.tasks.values_mut() {
+            ts.index_pending();
+        }
         let t = Instant::now();
         match checkpoint::save(self) {
             Ok(Some(dir)) => {
@@ -1283,6 +1312,7 @@ impl Writer {
         self.infos.insert(seq, Arc::clone(&info));
         let episode_task = episode.task.clone();
         let ts = self.tasks.entry(episode.task.clone()).or_default();
+        ts.index_pending();
         ts.poll_rebuilds();
         let slot = ts.members.len() as Slot;
         let n = episode.len();
@@ -1464,15 +1494,8 @@ impl Writer {
             .insert(episode.id.clone(), (episode.task.clone(), slot));
         ts.members.push(Some(member));
         let t_kept = t0.elapsed();
-        if let Some(index) = ts.index.as_mut() {
-            if let Some(m) = ts.members.get(slot as usize).and_then(Option::as_ref) {
-                let v = EpisodeView {
-                    embeddings: m.episode.embeddings.view(),
-                    g: &m.g,
-                    dim: m.episode.dim,
-                };
-                index.insert_episode(slot, v, Some(&m.episode));
-            }
+        if ts.index.is_some() {
+            ts.unindexed.push(slot);
             if let (Some(tb), Some(rows)) = (ts.bounds.as_mut(), own_bounds) {
                 if tb.rows.len() <= slot as usize {
                     tb.rows.resize_with(slot as usize + 1, || None);
@@ -1484,7 +1507,6 @@ impl Writer {
                 nominate_ms = t_nominate.as_secs_f64() * 1e3,
                 pairs_ms = (t_pairs - t_nominate).as_secs_f64() * 1e3,
                 kept_ms = (t_kept - t_pairs).as_secs_f64() * 1e3,
-                insert_ms = (t0.elapsed() - t_kept).as_secs_f64() * 1e3,
                 "episode matched"
             );
         } else if let EngineMode::Hnsw {
@@ -1534,8 +1556,13 @@ impl Writer {
                     tasks.remove(name);
                 }
                 Some(ts) => {
-                    let mut snap =
-                        relabel(name, ts, &self.opts.params, self.version, self.opts.threads);
+                    let mut snap = index_while_relabelling(
+                        name,
+                        ts,
+                        &self.opts.params,
+                        self.version,
+                        self.opts.threads,
+                    );
                     snap.stats.vectors = Some(self.opts.vectors);
                     if let (Some(ix), EngineMode::Hnsw { switch_frames, .. }) =
                         (snap.stats.index.as_mut(), self.opts.engine)
@@ -1696,6 +1723,68 @@ fn time_label(members: &[Option<Member>], e: &Kept) -> f64 {
         .unwrap_or(f64::NAN)
 }
 
+/// Relabels a task ([`relabel`]) while the episodes its write added go into the graphs, on
+/// another thread when the writer has two: the labels do not read the graphs, and the
+/// graphs do not read the labels (at 2,500 episodes the inserts were ~8 ms of a write and
+/// the positive selection and stats ran on one core).
+fn index_while_relabelling(
+    task: &str,
+    ts: &mut TaskState,
+    params: &Params,
+    version: u64,
+    threads: usize,
+) -> TaskSnapshot {
+    if threads <= 1 {
+        ts.index_pending();
+    }
+    let pending = std::mem::take(&mut ts.unindexed);
+    let mut snap = match ts.index.take() {
+        Some(mut index) if !pending.is_empty() => {
+            let members: Vec<(Slot, Arc<Episode>, Arc<[f64]>)> = pending
+                .into_iter()
+                .filter_map(|s| {
+                    let m = ts.members.get(s as usize)?.as_ref()?;
+                    Some((s, Arc::clone(&m.episode), Arc::clone(&m.g)))
+                })
+                .collect();
+            let snap = std::thread::scope(|sc| {
+                let inserting = sc.spawn(|| {
+                    let t = Instant::now();
+                    for (slot, episode, g) in &members {
+                        let v = EpisodeView {
+                            embeddings: episode.embeddings.view(),
+                            g,
+                            dim: episode.dim,
+                        };
+                        index.insert_episode(*slot, v, Some(episode));
+                    }
+                    t.elapsed()
+                });
+                let snap = relabel(task, ts, params, version, threads);
+                match inserting.join() {
+                    Ok(took) => tracing::debug!(
+                        task,
+                        episodes = members.len(),
+                        insert_ms = took.as_secs_f64() * 1e3,
+                        "inserted in the graphs while relabelling"
+                    ),
+                    Err(e) => std::panic::resume_unwind(e),
+                }
+                snap
+            });
+            ts.index = Some(index);
+            snap
+        }
+        index => {
+            ts.index = index;
+            relabel(task, ts, params, version, threads)
+        }
+    };
+    snap.stats.engine = Some(if ts.index.is_some() { "hnsw" } else { "exact" }.to_string());
+    snap.stats.index = ts.index.as_ref().map(TaskIndex::stats);
+    snap
+}
+
 /// A frame's recomputed labels.
 struct FrameUpdate {
     k: u32,
@@ -1817,8 +1906,42 @@ fn relabel(
         .filter_map(|&s| ts.members[s as usize].as_ref())
         .collect();
     let advs: Vec<&[f64]> = members.iter().map(|m| &m.advantage[..]).collect();
-    let positive = positive_labels_near(&advs, params.positive_frac, &mut ts.positive_bracket);
-    let t_positive = t0.elapsed();
+    let (bracket, truth_ranks) = (&mut ts.positive_bracket, &mut ts.truth_ranks);
+    let mut select = || {
+        let t = Instant::now();
+        let p = positive_labels_near(&advs, params.positive_frac, bracket);
+        (p, t.elapsed())
+    };
+    let mut aggregate = || {
+        let t = Instant::now();
+        let sums: Vec<&metrics::EpisodeSums> = members.iter().map(|m| &m.sums).collect();
+        let with_truth: Vec<&Member> = members
+            .iter()
+            .copied()
+            .filter(|m| m.episode.progress_true.is_some())
+            .collect();
+        let truth_frames: usize = with_truth.iter().map(|m| m.g.len()).sum();
+        // Ranking every frame on every write is O(N log N): past the limit, an even sample
+        // of the episodes (the same ones from one write to the next while the task grows
+        // slowly).
+        let step = truth_frames.div_ceil(GROUND_TRUTH_RANK_FRAMES).max(1);
+        let sampled: Vec<&Member> = with_truth.iter().copied().step_by(step).collect();
+        let ids: Vec<u64> = sampled.iter().map(|m| m.seq).collect();
+        let views: Vec<metrics::EpisodeView<'_>> =
+            sampled.iter().map(|m| m.metrics_view()).collect();
+        let spearmans =
+            metrics::global_spearmans_with(&views.iter().collect::<Vec<_>>(), &ids, truth_ranks);
+        let stats = metrics::aggregate(task, &sums, &spearmans, params, version);
+        (stats, t.elapsed())
+    };
+    // The positive selection and the stats each read every frame of the task, and neither
+    // needs the other: on two threads when the writer has them.
+    let ((positive, positive_took), (stats, stats_took)) = if threads > 1 {
+        rayon::join(select, aggregate)
+    } else {
+        (select(), aggregate())
+    };
+    let t_selected = t0.elapsed();
     let labels: Vec<Labels> = members
         .iter()
         .zip(positive)
@@ -1835,28 +1958,6 @@ fn relabel(
         })
         .collect();
     let t_labels = t0.elapsed();
-    let sums: Vec<&metrics::EpisodeSums> = members.iter().map(|m| &m.sums).collect();
-    let with_truth: Vec<&Member> = members
-        .iter()
-        .copied()
-        .filter(|m| m.episode.progress_true.is_some())
-        .collect();
-    let truth_frames: usize = with_truth.iter().map(|m| m.g.len()).sum();
-    // Ranking every frame on every write is O(N log N): past the limit, an even sample of
-    // the episodes (the same ones from one write to the next while the task grows slowly).
-    let step = truth_frames.div_ceil(GROUND_TRUTH_RANK_FRAMES).max(1);
-    let sampled: Vec<&Member> = with_truth.iter().copied().step_by(step).collect();
-    let ids: Vec<u64> = sampled.iter().map(|m| m.seq).collect();
-    let views: Vec<metrics::EpisodeView<'_>> = sampled.iter().map(|m| m.metrics_view()).collect();
-    let spearmans = metrics::global_spearmans_with(
-        &views.iter().collect::<Vec<_>>(),
-        &ids,
-        &mut ts.truth_ranks,
-    );
-    let mut stats = metrics::aggregate(task, &sums, &spearmans, params, version);
-    let t_stats = t0.elapsed();
-    stats.engine = Some(if ts.index.is_some() { "hnsw" } else { "exact" }.to_string());
-    stats.index = ts.index.as_ref().map(TaskIndex::stats);
     let labels = labels
         .into_iter()
         .zip(&members)
@@ -1876,10 +1977,11 @@ fn relabel(
         task,
         version,
         frames_ms = t_frames.as_secs_f64() * 1e3,
-        positive_ms = (t_positive - t_frames).as_secs_f64() * 1e3,
-        labels_ms = (t_labels - t_positive).as_secs_f64() * 1e3,
-        stats_ms = (t_stats - t_labels).as_secs_f64() * 1e3,
-        entries_ms = (t0.elapsed() - t_stats).as_secs_f64() * 1e3,
+        positive_ms = positive_took.as_secs_f64() * 1e3,
+        stats_ms = stats_took.as_secs_f64() * 1e3,
+        selected_ms = (t_selected - t_frames).as_secs_f64() * 1e3,
+        labels_ms = (t_labels - t_selected).as_secs_f64() * 1e3,
+        entries_ms = (t0.elapsed() - t_labels).as_secs_f64() * 1e3,
         "relabelled"
     );
     TaskSnapshot {

@@ -113,7 +113,9 @@ fn select_near(
             // The (count − above)-th largest of the gathered keys.
             let at = inside.len() - (count - above);
             let kth = *inside.select_nth_unstable(at).1;
-            (kth, bracket_at(&mut inside, at, side))
+            // Every key above the bracket is above `kth`, every one below it below.
+            let above = above + greater(&inside[at + 1..], kth);
+            (kth, above, bracket_at(&mut inside, at, side))
         })
     });
     let hit = near.is_some();
@@ -121,14 +123,14 @@ fn select_near(
     // plain integer keys: every frame above it is positive, and of the frames equal to it
     // the first ones in (episode, frame) order, up to `count`. At 10^4 episodes selecting
     // on (value, episode, frame) triples took 10–30 ms of every write.
-    let (kth, next) = near.unwrap_or_else(|| {
+    let (kth, above, next) = near.unwrap_or_else(|| {
         let mut all: Vec<i64> = keys().collect();
         let at = n - count;
         let kth = *all.select_nth_unstable(at).1;
-        (kth, bracket_at(&mut all, at, side))
+        let above = greater(&all[at + 1..], kth);
+        (kth, above, bracket_at(&mut all, at, side))
     });
     *bracket = next;
-    let above = keys().filter(|&k| k > kth).count();
     let mut ties = count - above;
     let labels = advantages
         .iter()
@@ -144,6 +146,13 @@ fn select_near(
         })
         .collect();
     (labels, hit)
+}
+
+/// How many of `keys` are above `kth`: applied to the keys `select_nth_unstable` left after
+/// `kth`'s place (every key above `kth` is there), it counts the frames strictly above the
+/// threshold without another pass over all of them.
+fn greater(keys: &[i64], kth: i64) -> usize {
+    keys.iter().filter(|&&k| k > kth).count()
 }
 
 /// The bracket of `side` keys on each side of `keys[at]`, once `keys` is partitioned around
