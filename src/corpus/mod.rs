@@ -794,15 +794,6 @@ impl Member {
         }
     }
 
-    /// Its frames as the graphs and the pair engine read them.
-    fn index_view(&self) -> EpisodeView<'_> {
-        EpisodeView {
-            embeddings: self.episode.embeddings.view(),
-            g: &self.g,
-            dim: self.episode.dim,
-        }
-    }
-
     /// A member whose labels are not computed yet (its frames are then marked dirty).
     fn new(stored: StoredEpisode) -> Self {
         let info = Arc::new(info_of(&stored));
@@ -992,7 +983,7 @@ impl TaskState {
         if let Some(index) = self.index.as_mut() {
             for slot in pending {
                 if let Some(m) = self.members.get(slot as usize).and_then(Option::as_ref) {
-                    index.insert_episode(slot, m.index_view(), Some(&m.episode));
+                    index.insert_episode(slot, EpisodeView::of(&m.episode, &m.g), Some(&m.episode));
                 }
             }
         }
@@ -1751,12 +1742,7 @@ fn index_while_relabelling(
                 let inserting = sc.spawn(|| {
                     let t = Instant::now();
                     for (slot, episode, g) in &members {
-                        let v = EpisodeView {
-                            embeddings: episode.embeddings.view(),
-                            g,
-                            dim: episode.dim,
-                        };
-                        index.insert_episode(*slot, v, Some(episode));
+                        index.insert_episode(*slot, EpisodeView::of(episode, g), Some(episode));
                     }
                     t.elapsed()
                 });
