@@ -489,6 +489,76 @@ fn the_hnsw_state_survives_restarts_and_damaged_files_are_rebuilt() {
     assert_eq!(server.list().len(), want.len());
 }
 
+/// A data directory whose checkpoint the previous format wrote (each frame's kept
+/// representatives as `(sim, slot, k)` lists, before they became rows of frame ids;
+/// tests/data/checkpoint-v1, made by 0d707f1, with a deleted episode) is loaded, not
+/// rebuilt, and serves the labels that build served; the next clean shutdown writes the
+/// current format, which loads to the same labels again.
+#[test]
+fn a_format_1_checkpoint_is_still_loaded_with_the_labels_it_served() {
+    let fixture = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/checkpoint-v1");
+    let tmp = tempdir();
+    copy_dir(&fixture.join("data"), &tmp.path().join("data"));
+    let cfg = fixture.join("urvc.toml").to_string_lossy().to_string();
+    let env = [("RUST_LOG", "info,hnsw_rs=warn")];
+    let args = ["--config", cfg.as_str()];
+    let served: Vec<urvc::model::Labels> = std::fs::read_to_string(fixture.join("labels.jsonl"))
+        .expect("fixture labels")
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a labels line"))
+        .collect();
+    assert_eq!(served.len(), 29);
+    let server = Server::start(tmp.path(), &env, &args);
+    let log = log_since(&server, 0);
+    assert!(
+        log.contains("hnsw state loaded from the index checkpoint"),
+        "{log}"
+    );
+    assert!(!log.contains("index checkpoint not used"), "{log}");
+    same_labels(&server, &served, "from a format-1 checkpoint");
+    // It keeps matching: a new episode is labelled from the loaded lists.
+    let all = serve_corpus();
+    let (s, v) = server.post_one(&all[30]);
+    assert_eq!(s, 201, "{v}");
+    let after: Vec<_> = served
+        .iter()
+        .map(|b| b.episode_id.clone())
+        .chain([all[30].episode_id.clone()])
+        .map(|id| server.labels(&id))
+        .collect();
+    assert!(
+        after[29].num_matches.iter().any(|&n| n > 0),
+        "{:?}",
+        after[29]
+    );
+    assert!(server.terminate(), "clean shutdown");
+    let manifest =
+        std::fs::read_to_string(checkpoint_dir(&tmp.path().join("data")).join("manifest.json"))
+            .expect("manifest");
+    assert!(manifest.contains("\"format\": 2"), "{manifest}");
+    std::fs::remove_file(tmp.path().join("data/labels-at-shutdown.json")).expect("saved labels");
+    let mark = server_log_len(tmp.path());
+    let server = Server::start(tmp.path(), &env, &args);
+    assert!(log_since(&server, mark).contains("hnsw state loaded from the index checkpoint"));
+    same_labels(
+        &server,
+        &after,
+        "from the format-2 checkpoint written after it",
+    );
+}
+
+fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).expect("mkdir");
+    for e in std::fs::read_dir(from).expect("fixture dir").flatten() {
+        let (src, dst) = (e.path(), to.join(e.file_name()));
+        if src.is_dir() {
+            copy_dir(&src, &dst);
+        } else {
+            std::fs::copy(&src, &dst).expect("copy");
+        }
+    }
+}
+
 fn server_log_len(dir: &std::path::Path) -> usize {
     std::fs::read_to_string(dir.join("server.log"))
         .map(|s| s.len())

@@ -72,6 +72,9 @@ impl From<CorpusError> for ApiError {
                 "the service is shutting down; retry against the restarted service",
             ),
             CorpusError::Store(s) => s.into(),
+            CorpusError::TaskFull { .. } => {
+                ApiError::new(StatusCode::INSUFFICIENT_STORAGE, "task_full", e.to_string())
+            }
         }
     }
 }

@@ -36,7 +36,8 @@ use std::sync::Arc;
 use bincode::Options;
 use serde::{Deserialize, Serialize};
 
-use super::{episode_of, CorpusOptions, EngineMode, Kept, Member, TaskState, Writer};
+use super::kept::{FrameId, KeptLists, Rows};
+use super::{episode_of, CorpusOptions, EngineMode, Member, TaskState, Writer};
 use crate::correct::matches::Slot;
 use crate::index::persist::{file_sum, io_err, write_atomically, FileSum, IndexFile, PersistError};
 use crate::index::{IndexParams, TaskIndex};
@@ -47,7 +48,9 @@ use crate::store::StoredEpisode;
 pub(super) const DIR: &str = "index";
 const CURRENT: &str = "CURRENT";
 const MANIFEST: &str = "manifest.json";
-const FORMAT: u32 = 1;
+/// 2: each slot's kept lists as [`Rows`] (12-byte entries, frame ids); 1 (still read): a
+/// list of `(sim, slot, k)` entries per frame.
+const FORMAT: u32 = 2;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct EngineKey {
@@ -79,7 +82,7 @@ struct TaskEntry {
 struct TaskFileRef<'a> {
     /// By slot: the ingest sequence number of the episode in it; `None` once deleted.
     seqs: Vec<Option<u64>>,
-    kept: &'a [Vec<Vec<Kept>>],
+    kept: &'a [Rows],
     index: Option<IndexFile>,
 }
 
@@ -87,8 +90,67 @@ struct TaskFileRef<'a> {
 #[derive(Deserialize)]
 pub(super) struct TaskFile {
     seqs: Vec<Option<u64>>,
-    kept: Vec<Vec<Vec<Kept>>>,
+    kept: Vec<Rows>,
     index: Option<IndexFile>,
+}
+
+/// A task's state as format 1 wrote it.
+#[derive(Serialize, Deserialize)]
+struct TaskFileV1 {
+    seqs: Vec<Option<u64>>,
+    /// `kept[slot][k]`: frame `k`'s representatives, sorted as the lists are.
+    kept: Vec<Vec<Vec<KeptV1>>>,
+    index: Option<IndexFile>,
+}
+
+/// A representative as format 1 wrote it.
+#[derive(Serialize, Deserialize)]
+struct KeptV1 {
+    sim: f64,
+    slot: Slot,
+    k: u32,
+}
+
+impl TaskFileV1 {
+    /// Its lists as rows, the frames numbered densely by slot (a slot holds as many frames
+    /// as it has lists), after checking that each representative is at a frame of a slot.
+    fn into_current(self) -> Result<TaskFile, String> {
+        let mut base = Vec::with_capacity(self.kept.len());
+        let mut total = 0usize;
+        for lists in &self.kept {
+            base.push(total);
+            total += lists.len();
+        }
+        if total > super::kept::MAX_TASK_FRAMES {
+            return Err("more frames than a task can hold".into());
+        }
+        let frames: Vec<usize> = self.kept.iter().map(Vec::len).collect();
+        let kept = self
+            .kept
+            .into_iter()
+            .map(|lists| {
+                let lists = lists
+                    .into_iter()
+                    .map(|l| {
+                        l.into_iter()
+                            .map(|e| match frames.get(e.slot as usize) {
+                                Some(&n) if (e.k as usize) < n => {
+                                    Ok((e.sim, (base[e.slot as usize] + e.k as usize) as FrameId))
+                                }
+                                _ => Err("a representative in an unknown frame".to_string()),
+                            })
+                            .collect::<Result<Vec<_>, _>>()
+                    })
+                    .collect::<Result<Vec<_>, _>>()?;
+                Ok(Rows::from_lists(lists, None))
+            })
+            .collect::<Result<Vec<_>, String>>()?;
+        Ok(TaskFile {
+            seqs: self.seqs,
+            kept,
+            index: self.index,
+        })
+    }
 }
 
 /// A checkpoint that passed every check against the store.
@@ -180,7 +242,7 @@ pub(super) fn save(w: &Writer) -> Result<Option<PathBuf>, PersistError> {
                 .iter()
                 .map(|m| m.as_ref().map(|m| m.seq))
                 .collect(),
-            kept: &ts.kept,
+            kept: ts.kept.all_rows(),
             index,
         };
         let fname = format!("{stem}.state");
@@ -286,7 +348,7 @@ fn check(
     let dir = root.join(name);
     let text = std::fs::read(dir.join(MANIFEST)).map_err(|e| format!("{MANIFEST}: {e}"))?;
     let m: Manifest = serde_json::from_slice(&text).map_err(|e| format!("{MANIFEST}: {e}"))?;
-    if m.format != FORMAT {
+    if m.format != FORMAT && m.format != 1 {
         return Err(format!("format {} (this build writes {FORMAT})", m.format));
     }
     if m.params != opts.params || m.engine != *key {
@@ -315,10 +377,19 @@ fn check(
             return Err(format!("{} is damaged (length or checksum)", t.file.name));
         }
         let f = std::fs::File::open(&path).map_err(|e| format!("{}: {e}", t.file.name))?;
-        let file: TaskFile = codec()
-            .with_limit(len)
-            .deserialize_from(BufReader::new(f))
-            .map_err(|e| format!("{}: {e}", t.file.name))?;
+        let read = BufReader::new(f);
+        let file: TaskFile = if m.format == 1 {
+            let old: TaskFileV1 = codec()
+                .with_limit(len)
+                .deserialize_from(read)
+                .map_err(|e| format!("{}: {e}", t.file.name))?;
+            old.into_current().map_err(|e| format!("{}: {e}", t.task))?
+        } else {
+            codec()
+                .with_limit(len)
+                .deserialize_from(read)
+                .map_err(|e| format!("{}: {e}", t.file.name))?
+        };
         let slots = file.seqs.len();
         if file.kept.len() != slots {
             return Err(format!(
@@ -332,32 +403,23 @@ fn check(
                 continue;
             };
             covered += 1;
-            if e.episode.task != t.task || e.episode.len() != file.kept[slot].len() {
+            if e.episode.task != t.task || e.episode.len() != file.kept[slot].frames() {
                 return Err(format!(
                     "slot {slot} of task {} does not hold episode {} as stored",
                     t.task, e.episode.id
                 ));
             }
         }
-        // Each representative must lie in an episode live at the checkpoint, at one of its
-        // frames (when the store still holds it; else it is dropped at restore).
-        let frames_of: Vec<Option<Option<usize>>> = file
+        // Each representative must lie in a frame of another slot (of an episode the store
+        // may no longer hold: those are dropped at restore).
+        KeptLists::check(&file.kept).map_err(|e| format!("{}: {e}", t.task))?;
+        if file
             .seqs
             .iter()
-            .map(|seq| seq.map(|s| by_seq.get(&s).map(|e| e.episode.len())))
-            .collect();
-        let bad =
-            file.kept
-                .iter()
-                .flatten()
-                .flatten()
-                .any(|k| match frames_of.get(k.slot as usize) {
-                    None | Some(None) => true,
-                    Some(Some(Some(n))) => k.k as usize >= *n,
-                    Some(Some(None)) => false,
-                });
-        if bad {
-            return Err(format!("{}: a representative in an unknown frame", t.task));
+            .zip(&file.kept)
+            .any(|(seq, r)| seq.is_none() && r.frames() > 0)
+        {
+            return Err(format!("{}: kept lists for a deleted slot", t.task));
         }
         if let Some(ix) = &file.index {
             let unknown = ix.live.len() > slots
@@ -427,7 +489,11 @@ pub(super) fn restore(w: &mut Writer, ck: Checkpoint, episodes: Vec<StoredEpisod
                 }
             }
         }
-        ts.kept = file.kept;
+        let members = &ts.members;
+        let kept = KeptLists::from_rows(file.kept, |s| {
+            members.get(s as usize)?.as_ref().map(|m| &m.g[..])
+        });
+        ts.kept = kept;
         if let Some(m) = w.opts.params.top_m {
             // Checkpoints written when lists kept 2m: cut to what is kept now.
             ts.cap_kept(super::kept_cap(m));
@@ -465,4 +531,51 @@ pub(super) fn restore(w: &mut Writer, ck: Checkpoint, episodes: Vec<StoredEpisod
         w.add(e);
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn v1(kept: Vec<Vec<Vec<(f64, Slot, u32)>>>) -> TaskFileV1 {
+        TaskFileV1 {
+            seqs: (0..kept.len() as u64).map(Some).collect(),
+            kept: kept
+                .into_iter()
+                .map(|frames| {
+                    frames
+                        .into_iter()
+                        .map(|l| {
+                            l.into_iter()
+                                .map(|(sim, slot, k)| KeptV1 { sim, slot, k })
+                                .collect()
+                        })
+                        .collect()
+                })
+                .collect(),
+            index: None,
+        }
+    }
+
+    #[test]
+    fn format_1_lists_become_rows_of_dense_frame_ids() {
+        // Slots of 2, 0 (deleted) and 3 frames: ids 0-1 and 2-4.
+        let file = v1(vec![
+            vec![vec![(0.9, 2, 1), (0.5, 2, 2)], vec![]],
+            vec![],
+            vec![vec![(0.8, 0, 1)], vec![], vec![(0.7, 0, 0)]],
+        ])
+        .into_current()
+        .expect("converts");
+        KeptLists::check(&file.kept).expect("consistent");
+        assert_eq!(file.kept[0].row(0), (&[0.9, 0.5][..], &[3, 4][..]));
+        assert_eq!(file.kept[1].frames(), 0);
+        assert_eq!(file.kept[2].row(0), (&[0.8][..], &[1][..]));
+        assert_eq!(file.kept[2].row(2), (&[0.7][..], &[0][..]));
+        for bad in [(0.9, 2, 3), (0.9, 1, 0), (0.9, 7, 0)] {
+            let err =
+                v1(vec![vec![vec![bad]], vec![], vec![vec![], vec![], vec![]]]).into_current();
+            assert!(err.is_err_and(|e| e.contains("unknown frame")), "{bad:?}");
+        }
+    }
 }

@@ -27,6 +27,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 mod checkpoint;
+mod kept;
 
 use crate::correct::advantage::{advantage, positive_labels_near, Bracket};
 use crate::correct::bound::{BoundBasis, BoundRows};
@@ -41,6 +42,7 @@ use crate::model::{
     check_task_dim, EmbRef, Episode, InputError, InputErrorKind, Labels, Params, Precision,
 };
 use crate::store::{content_hash, Opened, Store, StoreError, StoredEpisode};
+use kept::{FrameId, KeptLists, Rows};
 
 /// Why a write was refused or failed. Refusals leave the corpus unchanged.
 #[derive(Debug, thiserror::Error)]
@@ -53,6 +55,8 @@ pub enum CorpusError {
     NotFound(String),
     #[error("storage failed: {0}")]
     Store(#[from] StoreError),
+    #[error("task {task:?} would hold {frames} frames with this request, more than the {max} one task can hold; nothing of it was stored — put further episodes under another task", max = kept::MAX_TASK_FRAMES)]
+    TaskFull { task: String, frames: usize },
     #[error("the service is shutting down")]
     ShuttingDown,
 }
@@ -815,35 +819,6 @@ impl Member {
     }
 }
 
-/// A kept representative of a frame, as the labels read it: 16 bytes (at 10^4 episodes
-/// there are ~7·10^7 of them); its time label is read from its episode's.
-#[derive(Debug, Clone, Copy, Serialize, serde::Deserialize)]
-struct Kept {
-    sim: f64,
-    /// The episode it lies in.
-    slot: Slot,
-    /// Its stored frame index there.
-    k: u32,
-}
-
-/// Inserts `e` into a list sorted by similarity descending, then ingest order: `e`'s episode
-/// is the newest in the list (episodes are added in ingest order), so it goes after every
-/// entry at least as similar — the order `matches::used_matches` sorts into. With a cap the
-/// list is kept to `cap` entries and its allocation to `cap + 1` (growth by doubling would
-/// leave most full lists with a third of their memory unused).
-fn insert_kept(list: &mut Vec<Kept>, e: Kept, cap: Option<usize>) {
-    let at = list.partition_point(|x| x.sim.total_cmp(&e.sim) != std::cmp::Ordering::Less);
-    if let Some(c) = cap {
-        if list.len() == list.capacity() {
-            list.reserve_exact((c + 1).saturating_sub(list.len()).max(1));
-        }
-    }
-    list.insert(at, e);
-    if let Some(c) = cap {
-        list.truncate(c);
-    }
-}
-
 /// One task's state in the writer.
 ///
 /// Why not `correct::matches::MatchState`: it keeps each frame's representatives in arrival
@@ -855,9 +830,9 @@ fn insert_kept(list: &mut Vec<Kept>, e: Kept, cap: Option<usize>) {
 /// tests hold the two to the same labels.
 #[derive(Default)]
 struct TaskState {
-    /// `kept[slot][k]`: the kept representatives of frame `k`, sorted by similarity
-    /// descending, ties by ingest order.
-    kept: Vec<Vec<Vec<Kept>>>,
+    /// The kept representatives of every frame, sorted by similarity descending, ties by
+    /// ingest order; one [`Rows`] per slot, so `kept.slots() == members.len()`.
+    kept: KeptLists,
     /// Indexed by slot; `None` once deleted (slots are never reused).
     members: Vec<Option<Member>>,
     /// Slots in ingest order.
@@ -900,20 +875,8 @@ impl TaskState {
     /// become tombstones. Returns its member, if it was still there.
     fn forget(&mut self, slot: Slot) -> Option<Member> {
         self.index_pending();
-        for (other, frames) in self.kept.iter_mut().enumerate() {
-            if other as Slot == slot {
-                continue;
-            }
-            for (k, list) in frames.iter_mut().enumerate() {
-                let before = list.len();
-                list.retain(|e| e.slot != slot);
-                if list.len() != before {
-                    self.dirty.entry(other as Slot).or_default().push(k as u32);
-                }
-            }
-        }
-        if let Some(frames) = self.kept.get_mut(slot as usize) {
-            *frames = Vec::new();
+        for (other, frames) in self.kept.forget(slot) {
+            self.dirty.entry(other).or_default().extend(frames);
         }
         if let Some(index) = self.index.as_mut() {
             // Tombstoned now; bands with enough dead points are rebuilt from the live ones.
@@ -940,16 +903,10 @@ fn episode_of(members: &[Option<Member>], slot: Slot) -> Option<Arc<Episode>> {
 }
 
 impl TaskState {
-    /// Cuts every frame's kept list to `cap` (and its allocation to `cap + 1`, what
-    /// [`insert_kept`] keeps): at the switch to hnsw, and for lists a checkpoint wrote with
-    /// a larger cap.
+    /// Cuts every frame's kept list (and its room) to `cap`: at the switch to hnsw, and for
+    /// lists a checkpoint wrote with a larger cap.
     fn cap_kept(&mut self, cap: usize) {
-        for list in self.kept.iter_mut().flatten() {
-            if list.len() > cap {
-                list.truncate(cap);
-                list.shrink_to(cap + 1);
-            }
-        }
+        self.kept.cap_all(cap);
     }
 
     /// Fits the bound basis (`d` directions) on the live episodes and computes the bound
@@ -1156,6 +1113,8 @@ impl Writer {
         let mut seen: HashMap<&str, Option<usize>> = HashMap::new();
         let mut outcome = Vec::with_capacity(episodes.len());
         let mut fresh: Vec<(usize, u64)> = Vec::new();
+        // Frames each task would hold with the request's new episodes.
+        let mut task_frames: HashMap<&str, usize> = HashMap::new();
         for (i, (e, line)) in episodes.iter().enumerate() {
             if let Some(first) = seen.insert(&e.id, *line) {
                 let where_ = first.map_or(String::new(), |l| format!("; first seen on line {l}"));
@@ -1190,6 +1149,16 @@ impl Writer {
                 });
             }
             check_task_dim(&mut task_dim, e).map_err(|err| CorpusError::Input(at(err, *line)))?;
+            let held = task_frames
+                .entry(&e.task)
+                .or_insert_with(|| self.tasks.get(&e.task).map_or(0, |t| t.kept.frames()));
+            if !kept::frames_fit(*held, e.len()) {
+                return Err(CorpusError::TaskFull {
+                    task: e.task.clone(),
+                    frames: held.saturating_add(e.len()),
+                });
+            }
+            *held += e.len();
             fresh.push((i, hash));
             outcome.push(IngestedEpisode {
                 episode_id: e.id.clone(),
@@ -1339,16 +1308,8 @@ impl Writer {
             let floors: Vec<Option<Vec<f64>>> = earlier
                 .iter()
                 .map(|c| {
-                    let (c_max, lists) = (cap?, ts.kept.get(c.slot as usize)?);
-                    Some(
-                        lists
-                            .iter()
-                            .map(|l| match l.last() {
-                                Some(last) if l.len() >= c_max => last.sim,
-                                _ => f64::NEG_INFINITY,
-                            })
-                            .collect(),
-                    )
+                    let (c_max, rows) = (cap?, ts.kept.rows(c.slot)?);
+                    Some((0..rows.frames()).map(|k| rows.floor(k, c_max)).collect())
                 })
                 .collect();
             let views: Vec<Matched<'_>> = earlier
@@ -1386,7 +1347,7 @@ impl Writer {
         // The new episode's own frames: one representative per earlier episode, gathered in
         // ingest order, then stably sorted by similarity so that ties keep that order.
         let pairs_matched = pairs.len();
-        let mut own: Vec<Vec<Kept>> = vec![Vec::new(); n];
+        let mut own: Vec<Vec<(f64, FrameId)>> = vec![Vec::new(); n];
         let earlier: Vec<Slot> = earlier
             .into_iter()
             .filter(|c| ts.members[c.slot as usize].is_some())
@@ -1395,56 +1356,34 @@ impl Writer {
         for (&a, pair) in earlier.iter().zip(&pairs) {
             for (list, rep) in own.iter_mut().zip(&pair.b_in_a) {
                 if let Some(r) = rep {
-                    list.push(Kept {
-                        sim: r.sim,
-                        slot: a,
-                        k: r.k,
-                    });
+                    list.push((r.sim, ts.kept.id(a, r.k as usize)));
                 }
             }
         }
-        for list in &mut own {
-            list.sort_by(|x, y| y.sim.total_cmp(&x.sim));
-            if let Some(c) = cap {
-                list.truncate(c);
-                list.shrink_to(c + 1);
-            }
-        }
+        let own = Rows::from_lists(own, cap);
+        // The ids the new episode's frames get.
+        let own_id = ts.kept.next_id(0);
         // Each earlier frame with a representative in the new episode gains it at its place.
         // Episodes' lists are disjoint, so they are updated on several threads.
-        let mut pair_of: Vec<Option<&PairMatches>> = vec![None; ts.kept.len()];
+        let mut pair_of: Vec<Option<&PairMatches>> = vec![None; ts.kept.slots()];
         for (&a, p) in earlier.iter().zip(&pairs) {
             pair_of[a as usize] = Some(p);
         }
-        let mut work: Vec<(Slot, &mut Vec<Vec<Kept>>, &PairMatches)> = ts
+        let mut work: Vec<(Slot, &mut Rows, &PairMatches)> = ts
             .kept
-            .iter_mut()
-            .enumerate()
-            .filter_map(|(s, f)| pair_of[s].map(|p| (s as Slot, f, p)))
+            .rows_mut()
+            .filter_map(|(s, f)| pair_of[s as usize].map(|p| (s, f, p)))
             .collect();
-        let apply = |part: &mut [(Slot, &mut Vec<Vec<Kept>>, &PairMatches)]| {
+        let apply = |part: &mut [(Slot, &mut Rows, &PairMatches)]| {
             part.iter_mut()
-                .map(|(a, frames, pair)| {
+                .map(|(a, rows, pair)| {
                     let mut changed = Vec::new();
                     for (k, rep) in pair.a_in_b.iter().enumerate() {
                         if let Some(r) = rep {
-                            let list = &mut frames[k];
-                            if cap.is_some_and(|c| {
-                                list.len() >= c && list.last().is_some_and(|l| l.sim >= r.sim)
-                            }) {
-                                // Below every kept one of a full list: changes nothing.
-                                continue;
+                            // Not when it is below every kept one of a full list.
+                            if rows.insert(k, r.sim, own_id + r.k, cap) {
+                                changed.push(k as u32);
                             }
-                            insert_kept(
-                                list,
-                                Kept {
-                                    sim: r.sim,
-                                    slot,
-                                    k: r.k,
-                                },
-                                cap,
-                            );
-                            changed.push(k as u32);
                         }
                     }
                     (*a, changed)
@@ -1477,7 +1416,7 @@ impl Writer {
                 ts.dirty.entry(a).or_default().extend(frames);
             }
         }
-        ts.kept.push(own);
+        ts.kept.push(own, g);
         ts.dirty.insert(slot, (0..n as u32).collect());
         ts.order.insert(seq, slot);
         ts.frames += n;
@@ -1703,17 +1642,6 @@ fn match_against(
     out.into_iter().map(Option::unwrap_or_default).collect()
 }
 
-/// The time label of a kept representative. Lists never hold a deleted episode's entries
-/// ([`TaskState::forget`] removes them), so the member is there.
-fn time_label(members: &[Option<Member>], e: &Kept) -> f64 {
-    members
-        .get(e.slot as usize)
-        .and_then(Option::as_ref)
-        .and_then(|m| m.g.get(e.k as usize))
-        .copied()
-        .unwrap_or(f64::NAN)
-}
-
 /// Relabels a task ([`relabel`]) while the episodes its write added go into the graphs, on
 /// another thread when the writer has two: the labels do not read the graphs, and the
 /// graphs do not read the labels (at 2,500 episodes the inserts were ~8 ms of a write and
@@ -1809,26 +1737,25 @@ fn relabel(
             frames
                 .iter()
                 .map(|&k| {
-                    let list = &kept[*slot as usize][k as usize];
+                    let (sims, ids) = kept
+                        .rows(*slot)
+                        .map_or((&[][..], &[][..]), |r| r.row(k as usize));
                     // `used_matches`: those reaching ρ (a prefix, the list being sorted),
                     // at most m of them; `corrected`: their mean time label, summed in
-                    // that order, or the frame's own time label when there is none.
-                    let reach = list.partition_point(|e| e.sim >= params.rho);
+                    // that order, or the frame's own time label when there is none. Lists
+                    // never hold a deleted episode's entries ([`TaskState::forget`]).
+                    let reach = sims.partition_point(|&s| s >= params.rho);
                     let n = params.top_m.map_or(reach, |m| reach.min(m));
                     let corrected = if n == 0 {
                         own[k as usize]
                     } else {
-                        list[..n]
-                            .iter()
-                            .map(|e| time_label(members, e))
-                            .sum::<f64>()
-                            / n as f64
+                        ids[..n].iter().map(|&id| kept.time_label(id)).sum::<f64>() / n as f64
                     };
                     FrameUpdate {
                         k,
                         corrected,
                         num_matches: n as u32,
-                        best_kept: list.first().map_or(f64::NEG_INFINITY, |e| e.sim),
+                        best_kept: sims.first().copied().unwrap_or(f64::NEG_INFINITY),
                     }
                 })
                 .collect()
