@@ -16,6 +16,11 @@ pub(crate) fn uniform_f32(x: u64) -> impl FnMut() -> f32 {
     move || (next() >> 40) as f32 / (1u64 << 24) as f32 - 0.5
 }
 
+/// The time labels `k/n`, `k = 1..=n`, of an `n`-frame episode with every frame stored.
+pub(crate) fn time_grid(n: usize) -> Vec<f64> {
+    (1..=n).map(|k| k as f64 / n as f64).collect()
+}
+
 /// `episodes` synthetic episodes (default knobs) of about `frames` frames in `dim`
 /// dimensions, validated, and their time labels.
 pub(crate) fn synth_corpus(

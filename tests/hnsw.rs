@@ -535,7 +535,7 @@ fn a_format_1_checkpoint_is_still_loaded_with_the_labels_it_served() {
     let manifest =
         std::fs::read_to_string(checkpoint_dir(&tmp.path().join("data")).join("manifest.json"))
             .expect("manifest");
-    assert!(manifest.contains("\"format\": 2"), "{manifest}");
+    assert!(manifest.contains("\"format\": 3"), "{manifest}");
     std::fs::remove_file(tmp.path().join("data/labels-at-shutdown.json")).expect("saved labels");
     let mark = server_log_len(tmp.path());
     let server = Server::start(tmp.path(), &env, &args);
@@ -543,7 +543,7 @@ fn a_format_1_checkpoint_is_still_loaded_with_the_labels_it_served() {
     same_labels(
         &server,
         &after,
-        "from the format-2 checkpoint written after it",
+        "from the format-3 checkpoint written after it",
     );
 }
 

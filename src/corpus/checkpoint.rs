@@ -48,9 +48,10 @@ use crate::store::StoredEpisode;
 pub(super) const DIR: &str = "index";
 const CURRENT: &str = "CURRENT";
 const MANIFEST: &str = "manifest.json";
-/// 2: each slot's kept lists as [`Rows`] (12-byte entries, frame ids); 1 (still read): a
-/// list of `(sim, slot, k)` entries per frame.
-const FORMAT: u32 = 2;
+/// 3: each slot's kept lists as [`Rows`] (f32 keys and frame ids); 1 (still read): a list
+/// of `(sim, slot, k)` entries per frame. (2, rows of f64 similarities, was written only by
+/// a development build; it is not read.)
+const FORMAT: u32 = 3;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct EngineKey {
@@ -568,10 +569,15 @@ mod tests {
         .into_current()
         .expect("converts");
         KeptLists::check(&file.kept).expect("consistent");
-        assert_eq!(file.kept[0].row(0), (&[0.9, 0.5][..], &[3, 4][..]));
+        let row = |s: usize, k: usize| {
+            let r = &file.kept[s];
+            (r.best(k), r.ids(k).collect::<Vec<_>>())
+        };
+        assert_eq!(row(0, 0), (0.9, vec![3, 4]));
         assert_eq!(file.kept[1].frames(), 0);
-        assert_eq!(file.kept[2].row(0), (&[0.8][..], &[1][..]));
-        assert_eq!(file.kept[2].row(2), (&[0.7][..], &[0][..]));
+        assert_eq!(row(2, 0), (0.8, vec![1]));
+        assert_eq!(row(2, 1), (f64::NEG_INFINITY, vec![]));
+        assert_eq!(row(2, 2), (0.7, vec![0]));
         for bad in [(0.9, 2, 3), (0.9, 1, 0), (0.9, 7, 0)] {
             let err =
                 v1(vec![vec![vec![bad]], vec![], vec![vec![], vec![], vec![]]]).into_current();

@@ -1,16 +1,27 @@
 //! The kept representatives of a task's frames, as the service's writer holds them.
 //!
 //! Why not a `Vec` per frame: at 10^4 episodes a task has 1.5·10^6 frames with up to 30
-//! representatives each, and a `Vec` of 16-byte entries per frame (its allocation rounded up
-//! to the allocator's size class, plus its header) took 536 bytes a frame, a third of the
-//! raw f16 vectors (bench/RESULTS.md, session 10). Here an episode's lists share one
-//! allocation per field, as rows of a fixed stride, and a representative is 12 bytes: its
-//! exact f64 similarity and a 4-byte [`FrameId`], whose time label is read from a table by
-//! id. No similarity is rounded: the labels are the same bits as before.
+//! representatives each, and a `Vec` of 16-byte `(f64 sim, slot, k)` entries per frame (its
+//! allocation rounded up to the allocator's size class, plus its header) took 536 bytes a
+//! frame, a third of the raw f16 vectors (bench/RESULTS.md, session 10). Here an episode's
+//! lists share one allocation per field, as rows of a fixed stride, and a representative is
+//! 8 bytes: its similarity rounded to f32 and a 4-byte [`FrameId`], whose time label is read
+//! from a table by id.
+//!
+//! The rounding changes no label. `as f32` is monotone, so two keys that differ order their
+//! similarities, and a key that differs from `ρ`'s says which side of `ρ` its similarity is
+//! on; only where two keys are equal (or a key equals `ρ`'s) is the exact similarity needed,
+//! and it is recomputed then from the two frames' vectors, as the pairs scored it (`dot_f64`
+//! of the rows as held; [`exact_sim`]). Where the f32 key is the similarity itself (an f32
+//! score the exact engine kept unrounded) a flag in the id says so and nothing is
+//! recomputed. Each frame's best similarity, which the stats read, is held exactly.
 
 use serde::{Deserialize, Serialize};
+use std::cmp::Ordering;
 
+use crate::correct::exact::dot_f64;
 use crate::correct::matches::Slot;
+use crate::vectors::EmbRef;
 
 /// A frame's number within its task: frame `k` of the episode in slot `s` is
 /// `base[s] + k`. Ids are dense over the live frames, in slot order (which is ingest order),
@@ -18,13 +29,26 @@ use crate::correct::matches::Slot;
 /// renumbers the frames after the deleted ones ([`KeptLists::forget`]).
 pub(crate) type FrameId = u32;
 
-/// The most frames one task can hold (ids are 32-bit).
-pub(crate) const MAX_TASK_FRAMES: usize = u32::MAX as usize;
+/// The flag in an entry's id word: its key is its similarity exactly.
+const EXACT: u32 = 1 << 31;
+
+/// The most frames one task can hold (ids are 31-bit, beside the flag).
+pub(crate) const MAX_TASK_FRAMES: usize = (EXACT - 1) as usize;
 
 /// Whether a task holding `held` frames can take `adding` more.
 pub(crate) fn frames_fit(held: usize, adding: usize) -> bool {
     held.checked_add(adding)
         .is_some_and(|t| t <= MAX_TASK_FRAMES)
+}
+
+/// Slot → that episode's vectors as held (`n × dim`, row-major) and `dim`.
+pub(crate) type VectorsOf<'v> = dyn Fn(Slot) -> Option<(EmbRef<'v>, usize)> + Sync + 'v;
+
+/// The key of a similarity, and its id word with the flag where the key is exact.
+fn entry(sim: f64, id: FrameId) -> (f32, u32) {
+    let key = sim as f32;
+    let exact = f64::from(key).to_bits() == sim.to_bits();
+    (key, if exact { id | EXACT } else { id })
 }
 
 /// The kept lists of one episode's frames: row `k` holds frame `k`'s representatives,
@@ -35,10 +59,12 @@ pub(crate) struct Rows {
     stride: usize,
     /// Entries per row.
     len: Vec<u32>,
-    /// `sim[k * stride + i]`: the similarity of frame `k`'s `i`-th representative.
-    sim: Vec<f64>,
-    /// `id[k * stride + i]`: where that representative is.
-    id: Vec<FrameId>,
+    /// `key[k * stride + i]`: the similarity of frame `k`'s `i`-th representative, as f32.
+    key: Vec<f32>,
+    /// `id[k * stride + i]`: where that representative is, and [`EXACT`].
+    id: Vec<u32>,
+    /// Per frame: the exact similarity of its first representative (`-inf`: none).
+    best: Vec<f64>,
 }
 
 impl Rows {
@@ -47,14 +73,15 @@ impl Rows {
         Rows {
             stride,
             len: vec![0; n],
-            sim: vec![0.0; n * stride],
+            key: vec![0.0; n * stride],
             id: vec![0; n * stride],
+            best: vec![f64::NEG_INFINITY; n],
         }
     }
 
-    /// Rows from one list per frame, each in ingest order of its representatives' episodes:
-    /// sorted stably by similarity (so ties keep that order) and, with a cap, cut to it.
-    /// Capped rows get room for exactly the cap.
+    /// Rows from one list per frame of exact similarities, each in ingest order of its
+    /// representatives' episodes: sorted stably by similarity (so ties keep that order) and,
+    /// with a cap, cut to it. Capped rows get room for exactly the cap.
     pub(crate) fn from_lists(mut lists: Vec<Vec<(f64, FrameId)>>, cap: Option<usize>) -> Self {
         for l in &mut lists {
             l.sort_by(|x, y| y.0.total_cmp(&x.0));
@@ -67,10 +94,10 @@ impl Rows {
         for (k, l) in lists.iter().enumerate() {
             let s = k * stride;
             for (i, &(sim, id)) in l.iter().enumerate() {
-                rows.sim[s + i] = sim;
-                rows.id[s + i] = id;
+                (rows.key[s + i], rows.id[s + i]) = entry(sim, id);
             }
             rows.len[k] = l.len() as u32;
+            rows.best[k] = l.first().map_or(f64::NEG_INFINITY, |e| e.0);
         }
         rows
     }
@@ -80,36 +107,109 @@ impl Rows {
         self.len.len()
     }
 
-    /// Frame `k`'s representatives: their similarities and ids, best first.
-    pub(crate) fn row(&self, k: usize) -> (&[f64], &[FrameId]) {
-        let (s, l) = (k * self.stride, self.len[k] as usize);
-        (&self.sim[s..s + l], &self.id[s..s + l])
+    /// Frame `k`'s representatives' ids, best first.
+    pub(crate) fn ids(&self, k: usize) -> impl Iterator<Item = FrameId> + '_ {
+        let s = k * self.stride;
+        self.id[s..s + self.len[k] as usize]
+            .iter()
+            .map(|w| w & !EXACT)
     }
 
-    /// The similarity a new representative must beat to enter frame `k`'s list once it
-    /// holds `cap` entries (`-inf` while it holds fewer).
+    /// Whether frame `k`'s best similarity is its first entry's, recomputed by `exact`
+    /// where the key is rounded (a check for debug builds: it proves the rescores give the
+    /// bits the pairs gave).
+    pub(crate) fn best_is_exact(&self, k: usize, exact: &mut dyn FnMut(FrameId) -> f64) -> bool {
+        let s = k * self.stride;
+        if self.len[k] == 0 {
+            return self.best[k] == f64::NEG_INFINITY;
+        }
+        self.exact_at(s, exact).to_bits() == self.best[k].to_bits()
+    }
+
+    /// Frame `k`'s best kept similarity (`-inf` if none).
+    pub(crate) fn best(&self, k: usize) -> f64 {
+        self.best[k]
+    }
+
+    /// The exact similarity of entry `at` (a cell), from its key when that is exact, else
+    /// from `exact` (given the entry's id).
+    fn exact_at(&self, at: usize, exact: &mut dyn FnMut(FrameId) -> f64) -> f64 {
+        let w = self.id[at];
+        if w & EXACT != 0 {
+            f64::from(self.key[at])
+        } else {
+            exact(w & !EXACT)
+        }
+    }
+
+    /// How many of frame `k`'s representatives reach `rho` (a prefix, the row being
+    /// sorted). `exact` gives the exact similarity of frame `k` and an id.
+    pub(crate) fn reach(&self, k: usize, rho: f64, exact: &mut dyn FnMut(FrameId) -> f64) -> usize {
+        let (s, l) = (k * self.stride, self.len[k] as usize);
+        let keys = &self.key[s..s + l];
+        let r = rho as f32;
+        let lo = keys.partition_point(|x| x.partial_cmp(&r) == Some(Ordering::Greater));
+        let mut at = lo;
+        while at < l && keys[at] == r && self.exact_at(s + at, exact) >= rho {
+            at += 1;
+        }
+        at
+    }
+
+    /// A lower bound on the similarity a new representative must beat to enter frame `k`'s
+    /// list once it holds `cap` entries (`-inf` while it holds fewer): the last key, or the
+    /// f32 below it where the key is rounded.
     pub(crate) fn floor(&self, k: usize, cap: usize) -> f64 {
         let l = self.len[k] as usize;
         if l >= cap && l > 0 {
-            self.sim[k * self.stride + l - 1]
+            let at = k * self.stride + l - 1;
+            let key = self.key[at];
+            f64::from(if self.id[at] & EXACT != 0 {
+                key
+            } else {
+                key.next_down()
+            })
         } else {
             f64::NEG_INFINITY
         }
     }
 
-    /// Puts a representative of frame `k` at its place: after every entry at least as
-    /// similar (its episode is the newest in the list, as episodes are added in ingest
-    /// order). With a cap the list is then cut to it. Returns whether the list changed
-    /// (not when a full list's entries are all at least as similar).
-    pub(crate) fn insert(&mut self, k: usize, sim: f64, id: FrameId, cap: Option<usize>) -> bool {
+    /// Puts a representative of frame `k` with exact similarity `sim` at its place: after
+    /// every entry at least as similar (its episode is the newest in the list, as episodes
+    /// are added in ingest order). With a cap the list is then cut to it. Returns whether
+    /// the list changed (not when a full list's entries are all at least as similar, by
+    /// `>=`: +0 does not displace -0, as the pairs' floors compare). `exact` gives the exact
+    /// similarity of frame `k` and an id, for entries whose key ties `sim`'s.
+    pub(crate) fn insert(
+        &mut self,
+        k: usize,
+        sim: f64,
+        id: FrameId,
+        cap: Option<usize>,
+        exact: &mut dyn FnMut(FrameId) -> f64,
+    ) -> bool {
+        let (key, word) = entry(sim, id);
         let l = self.len[k] as usize;
-        if cap.is_some_and(|c| l >= c && l > 0 && self.sim[k * self.stride + l - 1] >= sim) {
-            // At most as similar as the last of a full list (by `>=`, as the pairs' floors
-            // compare: +0 does not displace -0).
-            return false;
+        let s = k * self.stride;
+        if cap.is_some_and(|c| l >= c && l > 0) {
+            let last = s + l - 1;
+            let full_of_better = match self.key[last].partial_cmp(&key) {
+                Some(Ordering::Greater) => true,
+                Some(Ordering::Less) => false,
+                _ => self.exact_at(last, exact) >= sim,
+            };
+            if full_of_better {
+                return false;
+            }
         }
-        let at = self.sim[k * self.stride..k * self.stride + l]
-            .partition_point(|x| x.total_cmp(&sim) != std::cmp::Ordering::Less);
+        let keys = &self.key[s..s + l];
+        let mut at = keys.partition_point(|x| x.total_cmp(&key) == Ordering::Greater);
+        while at < l
+            && self.key[s + at].total_cmp(&key) == Ordering::Equal
+            && self.exact_at(s + at, exact).total_cmp(&sim) != Ordering::Less
+        {
+            at += 1;
+        }
         let new_len = match cap {
             Some(c) if at >= c => return false,
             Some(c) => (l + 1).min(c),
@@ -120,11 +220,14 @@ impl Rows {
         }
         let s = k * self.stride;
         // Entries from `at` move one place on; the last falls off a full capped list.
-        self.sim.copy_within(s + at..s + new_len - 1, s + at + 1);
+        self.key.copy_within(s + at..s + new_len - 1, s + at + 1);
         self.id.copy_within(s + at..s + new_len - 1, s + at + 1);
-        self.sim[s + at] = sim;
-        self.id[s + at] = id;
+        self.key[s + at] = key;
+        self.id[s + at] = word;
         self.len[k] = new_len as u32;
+        if at == 0 {
+            self.best[k] = sim;
+        }
         true
     }
 
@@ -132,11 +235,12 @@ impl Rows {
     fn restride(&mut self, stride: usize) {
         let mut out = Rows::empty(self.frames(), stride);
         for k in 0..self.frames() {
-            let (sim, id) = self.row(k);
-            out.sim[k * stride..k * stride + sim.len()].copy_from_slice(sim);
-            out.id[k * stride..k * stride + id.len()].copy_from_slice(id);
+            let (from, l) = (k * self.stride, self.len[k] as usize);
+            out.key[k * stride..k * stride + l].copy_from_slice(&self.key[from..from + l]);
+            out.id[k * stride..k * stride + l].copy_from_slice(&self.id[from..from + l]);
             out.len[k] = self.len[k];
         }
+        out.best = std::mem::take(&mut self.best);
         *self = out;
     }
 
@@ -152,24 +256,37 @@ impl Rows {
 
     /// Drops the representatives with ids in `lo..hi` (a deleted episode's frames) and
     /// renumbers those above `hi` down by `hi - lo`, keeping each row's order. Returns the
-    /// frames whose lists lost an entry.
-    fn remove_ids(&mut self, lo: FrameId, hi: FrameId) -> Vec<u32> {
+    /// frames whose lists lost an entry. `exact` gives the exact similarity of a frame and
+    /// a (renumbered) id, for a row that lost its first entry.
+    fn remove_ids(
+        &mut self,
+        lo: FrameId,
+        hi: FrameId,
+        exact: &mut dyn FnMut(usize, FrameId) -> f64,
+    ) -> Vec<u32> {
         let shift = hi - lo;
         let mut changed = Vec::new();
         for k in 0..self.frames() {
             let (s, l) = (k * self.stride, self.len[k] as usize);
+            let first_gone = l > 0 && (lo..hi).contains(&(self.id[s] & !EXACT));
             let mut w = 0;
             for r in 0..l {
-                let id = self.id[s + r];
+                let (word, id) = (self.id[s + r], self.id[s + r] & !EXACT);
                 if (lo..hi).contains(&id) {
                     continue;
                 }
-                self.id[s + w] = if id >= hi { id - shift } else { id };
-                self.sim[s + w] = self.sim[s + r];
+                let id = if id >= hi { id - shift } else { id };
+                self.id[s + w] = id | (word & EXACT);
+                self.key[s + w] = self.key[s + r];
                 w += 1;
             }
             if w != l {
                 self.len[k] = w as u32;
+                if w == 0 {
+                    self.best[k] = f64::NEG_INFINITY;
+                } else if first_gone {
+                    self.best[k] = self.exact_at(s, &mut |id| exact(k, id));
+                }
                 changed.push(k as u32);
             }
         }
@@ -179,15 +296,69 @@ impl Rows {
     /// Whether the layout is consistent (for rows read back from a checkpoint).
     fn well_formed(&self) -> bool {
         let cells = self.frames().checked_mul(self.stride);
-        cells == Some(self.sim.len())
+        cells == Some(self.key.len())
             && cells == Some(self.id.len())
+            && self.best.len() == self.frames()
             && self.len.iter().all(|&l| l as usize <= self.stride)
     }
 
     /// Every held representative's id.
-    fn ids(&self) -> impl Iterator<Item = FrameId> + '_ {
-        (0..self.frames()).flat_map(|k| self.row(k).1.iter().copied())
+    fn all_ids(&self) -> impl Iterator<Item = FrameId> + '_ {
+        (0..self.frames()).flat_map(|k| self.ids(k))
     }
+}
+
+/// Which frame each id is, and its time label.
+#[derive(Debug, Default)]
+pub(crate) struct FrameIds {
+    /// By slot: the id of its frame 0 (a deleted slot's is the next slot's).
+    base: Vec<FrameId>,
+    /// By id: the frame's time label.
+    g: Vec<f64>,
+}
+
+impl FrameIds {
+    /// Where frame `id` is: its slot and index there.
+    pub(crate) fn locate(&self, id: FrameId) -> Option<(Slot, usize)> {
+        if id as usize >= self.g.len() {
+            return None;
+        }
+        // The last slot starting at or before `id`: a deleted slot starts where the next
+        // one does, so that is a live one.
+        let s = self.base.partition_point(|&b| b <= id).checked_sub(1)?;
+        Some((s as Slot, (id - self.base[s]) as usize))
+    }
+
+    /// The time label of frame `id`.
+    #[inline]
+    pub(crate) fn time_label(&self, id: FrameId) -> f64 {
+        self.g.get(id as usize).copied().unwrap_or(f64::NAN)
+    }
+}
+
+/// The exact similarity of frame `k` of `slot` and frame `id`, as the pairs score it:
+/// `dot_f64` of the two rows as held, widened to f32 (exactly; symmetric, so either may be
+/// the query). NaN if either is not there (which the writer's invariants rule out).
+pub(crate) fn exact_sim(
+    ids: &FrameIds,
+    vectors: &VectorsOf<'_>,
+    (slot, k): (Slot, usize),
+    id: FrameId,
+) -> f64 {
+    let (Some((ea, dim)), Some((other, j))) = (vectors(slot), ids.locate(id)) else {
+        return f64::NAN;
+    };
+    let Some((eb, _)) = vectors(other) else {
+        return f64::NAN;
+    };
+    let (mut wa, mut wb) = (Vec::new(), Vec::new());
+    let (Some(a), Some(b)) = (
+        ea.get(k * dim..(k + 1) * dim),
+        eb.get(j * dim..(j + 1) * dim),
+    ) else {
+        return f64::NAN;
+    };
+    dot_f64(a.f32_in(&mut wa), b.f32_in(&mut wb))
 }
 
 /// The kept lists of every frame of a task, by slot, and the frame ids' table.
@@ -195,10 +366,7 @@ impl Rows {
 pub(crate) struct KeptLists {
     /// By slot; a deleted episode's are empty (no rows).
     rows: Vec<Rows>,
-    /// By slot: the id of its frame 0.
-    base: Vec<FrameId>,
-    /// By id: the frame's time label.
-    g: Vec<f64>,
+    ids: FrameIds,
 }
 
 impl KeptLists {
@@ -209,32 +377,31 @@ impl KeptLists {
 
     /// Frames numbered (the live ones).
     pub(crate) fn frames(&self) -> usize {
-        self.g.len()
+        self.ids.g.len()
     }
 
     /// Adds the next slot's rows, for an episode with time labels `g` (one row per frame).
     /// The caller has checked [`frames_fit`].
     pub(crate) fn push(&mut self, rows: Rows, g: &[f64]) {
         debug_assert_eq!(rows.frames(), g.len());
-        self.base.push(self.g.len() as FrameId);
-        self.g.extend_from_slice(g);
+        self.ids.base.push(self.ids.g.len() as FrameId);
+        self.ids.g.extend_from_slice(g);
         self.rows.push(rows);
     }
 
     /// The id the next pushed episode's frame `k` will get.
     pub(crate) fn next_id(&self, k: usize) -> FrameId {
-        (self.g.len() + k) as FrameId
+        (self.ids.g.len() + k) as FrameId
     }
 
     /// The id of frame `k` of `slot`.
     pub(crate) fn id(&self, slot: Slot, k: usize) -> FrameId {
-        self.base[slot as usize] + k as FrameId
+        self.ids.base[slot as usize] + k as FrameId
     }
 
-    /// The time label of frame `id`.
-    #[inline]
-    pub(crate) fn time_label(&self, id: FrameId) -> f64 {
-        self.g.get(id as usize).copied().unwrap_or(f64::NAN)
+    /// The frame ids' table.
+    pub(crate) fn frame_ids(&self) -> &FrameIds {
+        &self.ids
     }
 
     /// The rows of `slot`'s frames.
@@ -247,37 +414,43 @@ impl KeptLists {
         &self.rows
     }
 
-    /// Every slot's rows, mutably, by slot.
-    pub(crate) fn rows_mut(&mut self) -> impl Iterator<Item = (Slot, &mut Rows)> {
-        self.rows
+    /// Every slot's rows, mutably, by slot, and the ids' table beside them.
+    pub(crate) fn rows_mut(&mut self) -> (impl Iterator<Item = (Slot, &mut Rows)>, &FrameIds) {
+        let rows = self
+            .rows
             .iter_mut()
             .enumerate()
-            .map(|(s, r)| (s as Slot, r))
+            .map(|(s, r)| (s as Slot, r));
+        (rows, &self.ids)
     }
 
     /// Drops episode `slot`: its rows, its frames' ids (the frames after it are renumbered)
     /// and its entries in every other frame's list. Returns, per slot, the frames whose
-    /// lists lost an entry.
-    pub(crate) fn forget(&mut self, slot: Slot) -> Vec<(Slot, Vec<u32>)> {
+    /// lists lost an entry. `vectors` are the episodes' (the deleted one's may be gone).
+    pub(crate) fn forget(&mut self, slot: Slot, vectors: &VectorsOf<'_>) -> Vec<(Slot, Vec<u32>)> {
         let s = slot as usize;
         let Some(n) = self.rows.get(s).map(Rows::frames) else {
             return Vec::new();
         };
-        let (lo, hi) = (self.base[s], self.base[s] + n as FrameId);
+        let (lo, hi) = (self.ids.base[s], self.ids.base[s] + n as FrameId);
+        // Renumbered first, so that the exact scores a list's new first entry needs look
+        // its id up in the new numbering.
+        self.rows[s] = Rows::default();
+        for b in &mut self.ids.base[s + 1..] {
+            *b -= n as FrameId;
+        }
+        self.ids.g.drain(lo as usize..hi as usize);
+        let ids = &self.ids;
         let mut changed = Vec::new();
         for (other, rows) in self.rows.iter_mut().enumerate() {
             if other != s {
-                let c = rows.remove_ids(lo, hi);
+                let o = other as Slot;
+                let c = rows.remove_ids(lo, hi, &mut |k, id| exact_sim(ids, vectors, (o, k), id));
                 if !c.is_empty() {
-                    changed.push((other as Slot, c));
+                    changed.push((o, c));
                 }
             }
         }
-        self.rows[s] = Rows::default();
-        for b in &mut self.base[s + 1..] {
-            *b -= n as FrameId;
-        }
-        self.g.drain(lo as usize..hi as usize);
         changed
     }
 
@@ -306,7 +479,7 @@ impl KeptLists {
         }
         for (s, r) in rows.iter().enumerate() {
             let (lo, hi) = (base[s], base[s] + r.frames());
-            if r.ids()
+            if r.all_ids()
                 .any(|id| id as usize >= total || (lo..hi).contains(&(id as usize)))
             {
                 return Err(format!("slot {s}: a representative in an unknown frame"));
@@ -335,9 +508,10 @@ impl KeptLists {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+    use std::collections::HashMap;
 
-    /// What the lists were before: a `Vec` per frame, sorted, inserted into with
-    /// `partition_point` and cut to the cap.
+    /// What the lists were before: a `Vec` of exact `(sim, id)` per frame, sorted, inserted
+    /// into with `partition_point` and cut to the cap.
     fn reference_insert(
         list: &mut Vec<(f64, FrameId)>,
         e: (f64, FrameId),
@@ -346,7 +520,7 @@ mod tests {
         if cap.is_some_and(|c| list.len() >= c && list.last().is_some_and(|l| l.0 >= e.0)) {
             return false;
         }
-        let at = list.partition_point(|x| x.0.total_cmp(&e.0) != std::cmp::Ordering::Less);
+        let at = list.partition_point(|x| x.0.total_cmp(&e.0) != Ordering::Less);
         list.insert(at, e);
         if let Some(c) = cap {
             list.truncate(c);
@@ -354,73 +528,186 @@ mod tests {
         true
     }
 
-    fn row_vec(r: &Rows, k: usize) -> Vec<(f64, FrameId)> {
-        let (s, i) = r.row(k);
-        s.iter().copied().zip(i.iter().copied()).collect()
+    /// Rows against the reference lists: the same ids in the same order, the best
+    /// similarity to the bit, and the same reach of every `rho` in `rhos`.
+    fn same(
+        rows: &Rows,
+        lists: &[Vec<(f64, FrameId)>],
+        sims: &HashMap<(usize, FrameId), f64>,
+        rhos: &[f64],
+    ) -> Result<(), TestCaseError> {
+        for (k, l) in lists.iter().enumerate() {
+            let ids: Vec<FrameId> = rows.ids(k).collect();
+            prop_assert_eq!(
+                ids,
+                l.iter().map(|e| e.1).collect::<Vec<_>>(),
+                "frame {}",
+                k
+            );
+            let best = l.first().map_or(f64::NEG_INFINITY, |e| e.0);
+            prop_assert_eq!(rows.best(k).to_bits(), best.to_bits(), "frame {}", k);
+            for &rho in rhos {
+                let want = l.partition_point(|e| e.0 >= rho);
+                let got = rows.reach(k, rho, &mut |id| sims[&(k, id)]);
+                prop_assert_eq!(got, want, "frame {} rho {}", k, rho);
+            }
+        }
+        Ok(())
+    }
+
+    /// Similarities that tie in f32 but not in f64, ±0, and ones f32 holds exactly.
+    fn close_values() -> Vec<f64> {
+        vec![
+            0.5,
+            0.5 + 1e-12,
+            0.5 - 1e-12,
+            0.5 + 3e-12,
+            f64::from(0.7f32),
+            f64::from(0.7f32) + 1e-13,
+            0.7,
+            -0.0,
+            0.0,
+            1e-40,
+            -1e-40,
+            0.9,
+            0.9 + 1e-15,
+            1.0,
+        ]
     }
 
     #[test]
     fn insert_keeps_order_ties_after_and_the_cap() {
+        let sims: HashMap<(usize, FrameId), f64> = [((0, 0), 0.9), ((0, 1), 0.5), ((0, 2), 0.5)]
+            .into_iter()
+            .collect();
+        let mut exact = |id| sims[&(0, id)];
         let mut r = Rows::from_lists(vec![vec![(0.5, 1), (0.9, 0), (0.5, 2)]], Some(3));
-        assert_eq!(row_vec(&r, 0), vec![(0.9, 0), (0.5, 1), (0.5, 2)]);
+        assert_eq!(r.ids(0).collect::<Vec<_>>(), vec![0, 1, 2]);
         // Equal to the last of a full list: not kept.
-        assert!(!r.insert(0, 0.5, 3, Some(3)));
+        assert!(!r.insert(0, 0.5, 3, Some(3), &mut exact));
         // Between: the last falls off.
-        assert!(r.insert(0, 0.7, 4, Some(3)));
-        assert_eq!(row_vec(&r, 0), vec![(0.9, 0), (0.7, 4), (0.5, 1)]);
+        assert!(r.insert(0, 0.7, 4, Some(3), &mut exact));
+        assert_eq!(r.ids(0).collect::<Vec<_>>(), vec![0, 4, 1]);
+        assert_eq!(r.best(0), 0.9);
+        // A new best.
+        assert!(r.insert(0, 0.95, 5, Some(3), &mut exact));
+        assert_eq!(
+            (r.ids(0).collect::<Vec<_>>(), r.best(0)),
+            (vec![5, 0, 4], 0.95)
+        );
         // Uncapped rows grow.
         let mut u = Rows::from_lists(vec![vec![], vec![(0.1, 7)]], None);
         assert_eq!(u.stride, 1);
-        for (i, s) in [0.3, 0.2, 0.3, 0.9, 0.0].into_iter().enumerate() {
-            assert!(u.insert(1, s, 10 + i as FrameId, None));
+        let vals = [0.3, 0.2, 0.3, 0.9, 0.0];
+        let mut exact = |id: FrameId| {
+            if id == 7 {
+                0.1
+            } else {
+                vals[(id - 10) as usize]
+            }
+        };
+        for (i, s) in vals.into_iter().enumerate() {
+            assert!(u.insert(1, s, 10 + i as FrameId, None, &mut exact));
         }
-        assert_eq!(
-            row_vec(&u, 1),
-            vec![
-                (0.9, 13),
-                (0.3, 10),
-                (0.3, 12),
-                (0.2, 11),
-                (0.1, 7),
-                (0.0, 14)
-            ]
-        );
-        assert!(row_vec(&u, 0).is_empty());
+        assert_eq!(u.ids(1).collect::<Vec<_>>(), vec![13, 10, 12, 11, 7, 14]);
+        assert_eq!(u.ids(0).count(), 0);
+        assert_eq!(u.best(0), f64::NEG_INFINITY);
     }
 
     #[test]
-    fn forget_renumbers_the_frames_after_and_reports_what_changed() {
+    fn keys_that_tie_in_f32_are_ordered_by_their_exact_similarity() {
+        let (lo, hi) = (0.5 - 1e-12, 0.5 + 1e-12);
+        assert_eq!(lo as f32, hi as f32);
+        let sims: HashMap<(usize, FrameId), f64> =
+            [((0, 1), lo), ((0, 2), hi)].into_iter().collect();
+        let mut asked = Vec::new();
+        let mut exact = |id| {
+            asked.push(id);
+            sims[&(0, id)]
+        };
+        let mut r = Rows::from_lists(vec![vec![(lo, 1)]], Some(2));
+        assert!(r.insert(0, hi, 2, Some(2), &mut exact));
+        assert_eq!(r.ids(0).collect::<Vec<_>>(), vec![2, 1]);
+        assert_eq!(asked, vec![1], "the tie is resolved by the exact score");
+        assert_eq!(r.best(0), hi);
+        // ρ between the two: only the first reaches it, though both keys equal ρ's.
+        assert_eq!(r.reach(0, 0.5, &mut |id| sims[&(0, id)]), 1);
+        assert_eq!(r.reach(0, lo, &mut |id| sims[&(0, id)]), 2);
+        // The floor of the full list is below its last similarity.
+        assert!(r.floor(0, 2) <= lo);
+        assert_eq!(r.floor(0, 3), f64::NEG_INFINITY);
+    }
+
+    #[test]
+    fn forget_renumbers_the_frames_after_and_rescores_a_lost_best() {
+        // Three episodes of 2, 3 and 2 frames in 5 dimensions: ids 0-1, 2-4, 5-6.
+        let mut next = crate::testutil::uniform_f32(7);
+        let eps: Vec<Vec<f32>> = [2, 3, 2]
+            .iter()
+            .map(|&n| (0..n * 5).map(|_| next()).collect())
+            .collect();
+        let vectors = |s: Slot| eps.get(s as usize).map(|e| (EmbRef::F32(e), 5));
+        let row = |s: usize, k: usize| &eps[s][k * 5..(k + 1) * 5];
+        let frames = [(0, 0), (0, 1), (1, 0), (1, 1), (1, 2), (2, 0), (2, 1)];
+        let sim = |a: (usize, usize), b: (usize, usize)| dot_f64(row(a.0, a.1), row(b.0, b.1));
+        // Every frame keeps every frame of the other episodes.
+        let lists_of = |s: usize, alive: &[usize]| -> Vec<Vec<(f64, FrameId)>> {
+            let ids: Vec<(FrameId, (usize, usize))> = frames
+                .iter()
+                .filter(|f| alive.contains(&f.0))
+                .enumerate()
+                .map(|(i, &f)| (i as FrameId, f))
+                .collect();
+            (0..eps[s].len() / 5)
+                .map(|k| {
+                    let mut l: Vec<(f64, FrameId)> = ids
+                        .iter()
+                        .filter(|(_, f)| f.0 != s)
+                        .map(|&(id, f)| (sim((s, k), f), id))
+                        .collect();
+                    l.sort_by(|x, y| y.0.total_cmp(&x.0));
+                    l
+                })
+                .collect()
+        };
         let mut kl = KeptLists::default();
-        // Three episodes of 2, 3 and 2 frames: ids 0-1, 2-4, 5-6.
-        kl.push(
-            Rows::from_lists(vec![vec![(0.9, 2), (0.8, 5)], vec![(0.7, 6)]], Some(4)),
-            &[0.5, 1.0],
-        );
-        kl.push(
-            Rows::from_lists(vec![vec![(0.9, 0)], vec![], vec![(0.6, 6)]], Some(4)),
-            &[0.2, 0.6, 1.0],
-        );
-        kl.push(
-            Rows::from_lists(vec![vec![(0.9, 3), (0.8, 1)], vec![(0.5, 0)]], Some(4)),
-            &[0.4, 1.0],
-        );
-        assert_eq!(kl.id(1, 2), 4);
-        assert_eq!(kl.time_label(kl.id(2, 1)), 1.0);
-        let changed = kl.forget(1);
-        assert_eq!(changed, vec![(0, vec![0]), (2, vec![0])]);
+        for (s, e) in eps.iter().enumerate() {
+            let g: Vec<f64> = (1..=e.len() / 5).map(|k| k as f64).collect();
+            kl.push(Rows::from_lists(lists_of(s, &[0, 1, 2]), None), &g);
+        }
+        assert_eq!(kl.frame_ids().locate(4), Some((1, 2)));
+        let changed = kl.forget(1, &vectors);
+        assert_eq!(changed, vec![(0, vec![0, 1]), (2, vec![0, 1])]);
         assert_eq!(kl.frames(), 4);
-        // Episode 2's frames are now 2-3.
-        assert_eq!(kl.id(2, 0), 2);
-        assert_eq!(kl.id(2, 1), 3);
-        assert_eq!(kl.id(0, 1), 1);
-        assert_eq!(row_vec(kl.rows(0).unwrap(), 0), vec![(0.8, 2)]);
-        assert_eq!(row_vec(kl.rows(0).unwrap(), 1), vec![(0.7, 3)]);
-        assert_eq!(row_vec(kl.rows(2).unwrap(), 0), vec![(0.8, 1)]);
-        assert_eq!(kl.time_label(3), 1.0);
-        assert_eq!(kl.time_label(2), 0.4);
-        assert_eq!(kl.rows(1).unwrap().frames(), 0);
-        // The next episode is numbered after the live frames.
+        assert_eq!((kl.id(2, 0), kl.id(2, 1)), (2, 3));
+        assert_eq!(kl.frame_ids().locate(3), Some((2, 1)));
+        assert_eq!(kl.frame_ids().locate(2), Some((2, 0)));
+        assert_eq!(kl.frame_ids().locate(4), None);
+        assert_eq!(kl.frame_ids().time_label(3), 2.0);
         assert_eq!(kl.next_id(0), 4);
+        for s in [0usize, 2] {
+            let want = lists_of(s, &[0, 2]);
+            let rows = kl.rows(s as Slot).unwrap();
+            for (k, l) in want.iter().enumerate() {
+                assert_eq!(
+                    rows.ids(k).collect::<Vec<_>>(),
+                    l.iter().map(|e| e.1).collect::<Vec<_>>()
+                );
+                assert_eq!(
+                    rows.best(k).to_bits(),
+                    l[0].0.to_bits(),
+                    "slot {s} frame {k}"
+                );
+            }
+        }
+        assert_eq!(kl.rows(1).unwrap().frames(), 0);
+        // The recomputed score is the one the lists were made from.
+        let ids = kl.frame_ids();
+        assert_eq!(
+            exact_sim(ids, &vectors, (0, 1), 3).to_bits(),
+            sim((0, 1), (2, 1)).to_bits()
+        );
+        assert!(exact_sim(ids, &vectors, (0, 1), 9).is_nan());
     }
 
     #[test]
@@ -432,11 +719,12 @@ mod tests {
         KeptLists::check(&rows).unwrap();
         let g = [vec![0.5, 1.0], vec![1.0]];
         let ok = KeptLists::from_rows(rows.clone(), |s| Some(&g[s as usize][..]));
-        assert_eq!(ok.time_label(ok.rows(0).unwrap().row(0).1[0]), 1.0);
-        assert_eq!(ok.time_label(1), 1.0);
+        let first = ok.rows(0).unwrap().ids(0).next().unwrap();
+        assert_eq!(ok.frame_ids().time_label(first), 1.0);
+        assert_eq!(ok.frame_ids().time_label(1), 1.0);
         // Episode 1 is not in the store any more: its frames are numbered, labels unknown.
         let gone = KeptLists::from_rows(rows.clone(), |s| (s == 0).then(|| &g[0][..]));
-        assert!(gone.time_label(2).is_nan());
+        assert!(gone.frame_ids().time_label(2).is_nan());
         assert_eq!(gone.frames(), 3);
         let mut outside = rows.clone();
         outside[1] = Rows::from_lists(vec![vec![(0.9, 3)]], Some(2));
@@ -449,44 +737,54 @@ mod tests {
         own[1] = Rows::from_lists(vec![vec![(0.9, 2)]], Some(2));
         assert!(KeptLists::check(&own).is_err());
         let mut bent = rows;
-        bent[0].sim.pop();
+        bent[0].key.pop();
         let err = KeptLists::check(&bent).unwrap_err();
         assert!(err.contains("malformed"), "{err}");
     }
 
     #[test]
-    fn frames_fit_stops_at_32_bits() {
+    fn frames_fit_stops_at_31_bits() {
         assert!(frames_fit(MAX_TASK_FRAMES - 10, 10));
         assert!(!frames_fit(MAX_TASK_FRAMES - 10, 11));
         assert!(!frames_fit(usize::MAX, 1));
     }
 
     proptest! {
-        /// The rows hold what the old per-frame lists held, insertion by insertion, capped
-        /// or not, ties and ±0 included, and after capping.
+        /// The rows hold what the old per-frame lists of exact similarities held, insertion
+        /// by insertion, capped or not, with similarities that tie in f32, ±0 and ρ on a
+        /// tie, and after capping.
         #[test]
-        fn rows_match_the_vec_lists(
-            ops in prop::collection::vec((0usize..3, prop::sample::select(vec![-0.0, 0.0, 0.25, 0.5, 0.5, 0.75, 1.0, -1.0])), 0..80),
+        fn rows_match_the_exact_lists(
+            ops in prop::collection::vec((0usize..3, prop::sample::select(close_values())), 0..80),
             cap in prop::option::of(1usize..6),
             recap in 1usize..6,
         ) {
             let mut rows = Rows::from_lists(vec![Vec::new(); 3], cap);
             let mut lists: Vec<Vec<(f64, FrameId)>> = vec![Vec::new(); 3];
+            let mut sims = HashMap::new();
             for (i, (k, s)) in ops.into_iter().enumerate() {
-                let a = rows.insert(k, s, i as FrameId, cap);
-                let b = reference_insert(&mut lists[k], (s, i as FrameId), cap);
+                let id = i as FrameId;
+                let a = rows.insert(k, s, id, cap, &mut |id| sims[&(k, id)]);
+                sims.insert((k, id), s);
+                let b = reference_insert(&mut lists[k], (s, id), cap);
                 prop_assert_eq!(a, b);
+                if let Some(c) = cap {
+                    let floor = rows.floor(k, c);
+                    let last = if lists[k].len() >= c { lists[k][c - 1].0 } else { f64::NEG_INFINITY };
+                    prop_assert!(floor <= last);
+                }
             }
-            let bits = |l: &[(f64, FrameId)]| l.iter().map(|x| (x.0.to_bits(), x.1)).collect::<Vec<_>>();
-            for (k, l) in lists.iter_mut().enumerate() {
-                prop_assert_eq!(bits(&row_vec(&rows, k)), bits(l));
+            let rhos = close_values();
+            same(&rows, &lists, &sims, &rhos)?;
+            for l in &mut lists {
                 l.truncate(recap);
             }
             rows.cap_to(recap);
             prop_assert!(rows.well_formed());
-            for (k, l) in lists.iter().enumerate() {
-                prop_assert_eq!(bits(&row_vec(&rows, k)), bits(l));
-            }
+            same(&rows, &lists, &sims, &rhos)?;
+            // Rows made from the lists at once hold the same.
+            let made = Rows::from_lists(lists.clone(), None);
+            same(&made, &lists, &sims, &rhos)?;
         }
     }
 }

@@ -42,7 +42,7 @@ use crate::model::{
     check_task_dim, EmbRef, Episode, InputError, InputErrorKind, Labels, Params, Precision,
 };
 use crate::store::{content_hash, Opened, Store, StoreError, StoredEpisode};
-use kept::{FrameId, KeptLists, Rows};
+use kept::{exact_sim, FrameId, KeptLists, Rows};
 
 /// Why a write was refused or failed. Refusals leave the corpus unchanged.
 #[derive(Debug, thiserror::Error)]
@@ -875,7 +875,9 @@ impl TaskState {
     /// become tombstones. Returns its member, if it was still there.
     fn forget(&mut self, slot: Slot) -> Option<Member> {
         self.index_pending();
-        for (other, frames) in self.kept.forget(slot) {
+        let members = &self.members;
+        let vectors = |s: Slot| vectors_of(members, s);
+        for (other, frames) in self.kept.forget(slot, &vectors) {
             self.dirty.entry(other).or_default().extend(frames);
         }
         if let Some(index) = self.index.as_mut() {
@@ -954,12 +956,17 @@ impl TaskState {
     }
 }
 
+/// A member's vectors as held, and their dimension (for the kept lists' exact rescores).
+fn vectors_of(members: &[Option<Member>], slot: Slot) -> Option<(EmbRef<'_>, usize)> {
+    let m = members.get(slot as usize)?.as_ref()?;
+    Some((m.episode.embeddings.view(), m.episode.dim))
+}
+
 fn view_of(members: &[Option<Member>], slot: Slot) -> Option<EpisodeView<'_>> {
-    members.get(slot as usize)?.as_ref().map(|m| EpisodeView {
-        embeddings: m.episode.embeddings.view(),
-        g: &m.g,
-        dim: m.episode.dim,
-    })
+    members
+        .get(slot as usize)?
+        .as_ref()
+        .map(|m| EpisodeView::of(&m.episode, &m.g))
 }
 
 /// With the hnsw engine a frame keeps its best `m + ⌈m/4⌉` representatives, not all of
@@ -1317,11 +1324,7 @@ impl Writer {
                 .zip(&floors)
                 .filter_map(|(c, f)| Some((ts.members[c.slot as usize].as_ref()?, c, f)))
                 .map(|(m, c, f)| {
-                    let v = EpisodeView {
-                        embeddings: m.episode.embeddings.view(),
-                        g: &m.g,
-                        dim: m.episode.dim,
-                    };
+                    let v = EpisodeView::of(&m.episode, &m.g);
                     let bounds = ts
                         .bounds
                         .as_ref()
@@ -1369,11 +1372,12 @@ impl Writer {
         for (&a, p) in earlier.iter().zip(&pairs) {
             pair_of[a as usize] = Some(p);
         }
-        let mut work: Vec<(Slot, &mut Rows, &PairMatches)> = ts
-            .kept
-            .rows_mut()
+        let (all_rows, ids) = ts.kept.rows_mut();
+        let mut work: Vec<(Slot, &mut Rows, &PairMatches)> = all_rows
             .filter_map(|(s, f)| pair_of[s as usize].map(|p| (s, f, p)))
             .collect();
+        let members = &ts.members;
+        let vectors = |s: Slot| vectors_of(members, s);
         let apply = |part: &mut [(Slot, &mut Rows, &PairMatches)]| {
             part.iter_mut()
                 .map(|(a, rows, pair)| {
@@ -1381,7 +1385,8 @@ impl Writer {
                     for (k, rep) in pair.a_in_b.iter().enumerate() {
                         if let Some(r) = rep {
                             // Not when it is below every kept one of a full list.
-                            if rows.insert(k, r.sim, own_id + r.k, cap) {
+                            let mut exact = |id| exact_sim(ids, &vectors, (*a, k), id);
+                            if rows.insert(k, r.sim, own_id + r.k, cap, &mut exact) {
                                 changed.push(k as u32);
                             }
                         }
@@ -1730,32 +1735,46 @@ fn relabel(
     {
         let kept = &ts.kept;
         let members = &ts.members;
+        let vectors = |s: Slot| vectors_of(members, s);
         let compute = |(slot, frames): &(Slot, Vec<u32>)| -> Vec<FrameUpdate> {
             let own = members[*slot as usize]
                 .as_ref()
                 .map_or(&[][..], |m| &m.g[..]);
+            let ids = kept.frame_ids();
             frames
                 .iter()
                 .map(|&k| {
-                    let (sims, ids) = kept
-                        .rows(*slot)
-                        .map_or((&[][..], &[][..]), |r| r.row(k as usize));
+                    let k_ = k as usize;
+                    let Some(rows) = kept.rows(*slot) else {
+                        return FrameUpdate {
+                            k,
+                            corrected: own[k_],
+                            num_matches: 0,
+                            best_kept: f64::NEG_INFINITY,
+                        };
+                    };
+                    let mut exact = |id| exact_sim(ids, &vectors, (*slot, k_), id);
+                    debug_assert!(rows.best_is_exact(k_, &mut exact), "slot {slot} frame {k}");
                     // `used_matches`: those reaching ρ (a prefix, the list being sorted),
                     // at most m of them; `corrected`: their mean time label, summed in
                     // that order, or the frame's own time label when there is none. Lists
                     // never hold a deleted episode's entries ([`TaskState::forget`]).
-                    let reach = sims.partition_point(|&s| s >= params.rho);
+                    let reach = rows.reach(k_, params.rho, &mut exact);
                     let n = params.top_m.map_or(reach, |m| reach.min(m));
                     let corrected = if n == 0 {
-                        own[k as usize]
+                        own[k_]
                     } else {
-                        ids[..n].iter().map(|&id| kept.time_label(id)).sum::<f64>() / n as f64
+                        rows.ids(k_)
+                            .take(n)
+                            .map(|id| ids.time_label(id))
+                            .sum::<f64>()
+                            / n as f64
                     };
                     FrameUpdate {
                         k,
                         corrected,
                         num_matches: n as u32,
-                        best_kept: sims.first().copied().unwrap_or(f64::NEG_INFINITY),
+                        best_kept: rows.best(k_),
                     }
                 })
                 .collect()

@@ -852,8 +852,8 @@ mod tests {
     fn f16_views_match_as_their_widened_f32_values() {
         use crate::vectors::{Embeddings, Precision};
         let (na, nb, dim) = (23, 31, 37);
-        let ga: Vec<f64> = (1..=na).map(|k| k as f64 / na as f64).collect();
-        let gb: Vec<f64> = (1..=nb).map(|k| k as f64 / nb as f64).collect();
+        let ga = crate::testutil::time_grid(na);
+        let gb = crate::testutil::time_grid(nb);
         let half = |v: Vec<f32>| Embeddings::F32(v).into_precision(Precision::F16);
         let (ha, hb) = (
             half(episode(7, na, dim, &[])),
@@ -934,8 +934,8 @@ mod tests {
             exact_scores: bool,
         ) {
             let dim = 16;
-            let ga: Vec<f64> = (1..=na).map(|k| k as f64 / na as f64).collect();
-            let gb: Vec<f64> = (1..=nb).map(|k| k as f64 / nb as f64).collect();
+            let ga = crate::testutil::time_grid(na);
+            let gb = crate::testutil::time_grid(nb);
             let (ea, eb) = (episode(seed, na, dim, &[]), episode(seed ^ 0x5A5A, nb, dim, &[]));
             let a = EpisodeView { embeddings: (&ea).into(), g: &ga, dim };
             let b = EpisodeView { embeddings: (&eb).into(), g: &gb, dim };
@@ -984,8 +984,8 @@ mod tests {
         ) {
             use crate::vectors::{Embeddings, Precision};
             let dim = 24;
-            let ga: Vec<f64> = (1..=na).map(|k| k as f64 / na as f64).collect();
-            let gb: Vec<f64> = (1..=nb).map(|k| k as f64 / nb as f64).collect();
+            let ga = crate::testutil::time_grid(na);
+            let gb = crate::testutil::time_grid(nb);
             // `a`'s frames 3 and 4 are equal, and `b`'s 0 and 5 copy `a`'s 0 and 4: `b`'s frame
             // 0 has an unambiguous representative, its frame 5 a tie.
             let ea = episode(seed, na, dim, &[(3, 4)]);
@@ -1068,8 +1068,8 @@ mod tests {
             use crate::correct::bound::BoundBasis;
             use crate::vectors::{Embeddings, Precision};
             let dim = 24;
-            let ga: Vec<f64> = (1..=na).map(|k| k as f64 / na as f64).collect();
-            let gb: Vec<f64> = (1..=nb).map(|k| k as f64 / nb as f64).collect();
+            let ga = crate::testutil::time_grid(na);
+            let gb = crate::testutil::time_grid(nb);
             let ea = episode(seed, na, dim, &[(3, 4)]);
             let mut eb = episode(seed ^ 0x5A5A, nb, dim, &[]);
             for (from, to) in [(0, 0), (4, 5), (7, 2)] {

@@ -528,7 +528,7 @@ mod tests {
         let lens = [3usize, 9, 1, 14, 6];
         let g: Vec<Vec<f64>> = lens
             .iter()
-            .map(|&n| (1..=n).map(|k| k as f64 / n as f64).collect())
+            .map(|&n| crate::testutil::time_grid(n))
             .collect();
         // Ties in the truth, so that its ranks are averages.
         let p: Vec<Vec<f64>> = g
@@ -579,7 +579,7 @@ mod tests {
         let data: Vec<[Vec<f64>; 5]> = lens
             .iter()
             .map(|&n| {
-                let g: Vec<f64> = (1..=n).map(|k| k as f64 / n as f64).collect();
+                let g = crate::testutil::time_grid(n);
                 let c: Vec<f64> = g.iter().map(|v| v + 0.2 * next() - 0.1).collect();
                 let r: Vec<f64> = (0..n).map(|_| 0.1 * next() - 0.05).collect();
                 let kept: Vec<f64> = (0..n).map(|_| 0.85 + 0.15 * next()).collect();
