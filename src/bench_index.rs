@@ -236,7 +236,7 @@ pub fn agreement(reference: &TaskResult, candidate: &TaskResult) -> (f64, f64, f
         for (a, b) in rl.corrected.iter().zip(cl.corrected.iter()) {
             err.push((a - b).abs());
         }
-        for (a, b) in rl.positive.iter().zip(&cl.positive) {
+        for (a, b) in rl.positive.iter().zip(cl.positive.iter()) {
             frames += 1;
             differs += u64::from(a != b);
         }

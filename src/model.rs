@@ -303,7 +303,7 @@ pub struct Labels {
     pub g: Arc<[f64]>,
     pub corrected: Arc<[f64]>,
     pub advantage: Arc<[f64]>,
-    pub positive: Vec<bool>,
+    pub positive: Arc<[bool]>,
     pub num_matches: Arc<[u32]>,
 }
 

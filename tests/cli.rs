@@ -95,7 +95,7 @@ fn correct_writes_one_label_line_per_episode_equal_to_the_library() {
     }
     let positives: usize = labels
         .iter()
-        .flat_map(|l| &l.positive)
+        .flat_map(|l| l.positive.iter())
         .filter(|&&p| p)
         .count();
     let frames: usize = labels.iter().map(|l| l.g.len()).sum();

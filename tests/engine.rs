@@ -440,7 +440,7 @@ fn match_state_grows_and_shrinks_to_the_batch_answer() {
             let b = labels_of(&batch, &corpus[*s as usize].id);
             assert!(close(&l.corrected, &b.corrected, 1e-12), "seed {seed}");
             assert_eq!(l.num_matches[..], b.num_matches[..]);
-            assert_eq!(l.positive, b.positive);
+            assert_eq!(&l.positive[..], &b.positive[..]);
         }
     }
 }

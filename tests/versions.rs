@@ -1,5 +1,6 @@
 //! Published versions share the label series of the episodes a write did not change (with
-//! each other and with the writer), and a write never changes a version already published.
+//! each other and with the writer), positive labels included, and a write never changes a
+//! version already published.
 //! Against the real store in a temporary directory.
 
 mod common;
@@ -99,6 +100,29 @@ fn versions_share_unchanged_series_and_keep_their_own() {
     );
     assert_eq!(labels_at(&handle, v2, "a").corrected, a2.corrected);
     assert_eq!(labels_at(&handle, v1, "a").corrected, a1.corrected);
+
+    // Positive labels a write left as they were are the same allocation in both versions
+    // (the selection runs over every frame on each write, so a copy per version would add
+    // a byte a frame per kept version).
+    let pairs = [(&a1, &a2), (&a2, &a3), (&b2, &b3), (&a3, &a4)];
+    let equal: Vec<bool> = pairs
+        .iter()
+        .map(|(x, y)| x.positive[..] == y.positive[..])
+        .collect();
+    assert!(
+        equal.iter().any(|&e| e),
+        "some write must leave some episode's positives as they were: {equal:?}"
+    );
+    for ((x, y), e) in pairs.iter().zip(&equal) {
+        assert_eq!(
+            *e,
+            Arc::ptr_eq(&x.positive, &y.positive),
+            "{} at versions {} and {}: equal positives shared, changed ones not",
+            x.episode_id,
+            x.corpus_version,
+            y.corpus_version
+        );
+    }
     drop(handle);
     writer.join().expect("writer stops");
 }

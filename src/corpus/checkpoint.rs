@@ -116,16 +116,10 @@ impl TaskFileV1 {
     /// Its lists as rows, the frames numbered densely by slot (a slot holds as many frames
     /// as it has lists), after checking that each representative is at a frame of a slot.
     fn into_current(self) -> Result<TaskFile, String> {
-        let mut base = Vec::with_capacity(self.kept.len());
-        let mut total = 0usize;
-        for lists in &self.kept {
-            base.push(total);
-            total += lists.len();
-        }
-        if total > super::kept::MAX_TASK_FRAMES {
-            return Err("more frames than a task can hold".into());
-        }
         let frames: Vec<usize> = self.kept.iter().map(Vec::len).collect();
+        let Some((base, _)) = super::kept::bases(frames.iter().copied()) else {
+            return Err("more frames than a task can hold".into());
+        };
         let kept = self
             .kept
             .into_iter()
@@ -497,7 +491,7 @@ pub(super) fn restore(w: &mut Writer, ck: Checkpoint, episodes: Vec<StoredEpisod
         ts.kept = kept;
         if let Some(m) = w.opts.params.top_m {
             // Checkpoints written when lists kept 2m: cut to what is kept now.
-            ts.cap_kept(super::kept_cap(m));
+            ts.kept.cap_all(super::kept_cap(m));
         }
         if let Some(ixf) = file.index {
             let members = &ts.members;

@@ -41,6 +41,21 @@ pub(crate) fn frames_fit(held: usize, adding: usize) -> bool {
         .is_some_and(|t| t <= MAX_TASK_FRAMES)
 }
 
+/// Each slot's first frame id, from each slot's frame count in slot order, and the frames in
+/// all; `None` if together they are more than a task can hold.
+pub(crate) fn bases(frames: impl IntoIterator<Item = usize>) -> Option<(Vec<usize>, usize)> {
+    let mut base = Vec::new();
+    let mut total = 0usize;
+    for n in frames {
+        if !frames_fit(total, n) {
+            return None;
+        }
+        base.push(total);
+        total += n;
+    }
+    Some((base, total))
+}
+
 /// Slot → that episode's vectors as held (`n × dim`, row-major) and `dim`.
 pub(crate) type VectorsOf<'v> = dyn Fn(Slot) -> Option<(EmbRef<'v>, usize)> + Sync + 'v;
 
@@ -127,8 +142,15 @@ impl Rows {
     }
 
     /// Frame `k`'s best kept similarity (`-inf` if none).
+    #[cfg(test)]
     pub(crate) fn best(&self, k: usize) -> f64 {
         self.best[k]
+    }
+
+    /// Every frame's best similarity (`-inf`: none), by frame: what the stats' coverage is
+    /// read off.
+    pub(crate) fn bests(&self) -> &[f64] {
+        &self.best
     }
 
     /// The exact similarity of entry `at` (a cell), from its key when that is exact, else
@@ -454,7 +476,8 @@ impl KeptLists {
         changed
     }
 
-    /// Cuts every list to `cap`.
+    /// Cuts every frame's list (and its room) to `cap`: at the switch to hnsw, and for lists
+    /// a checkpoint wrote with a larger cap.
     pub(crate) fn cap_all(&mut self, cap: usize) {
         for r in &mut self.rows {
             r.cap_to(cap);
@@ -465,18 +488,12 @@ impl KeptLists {
     /// formed, and each representative in a frame of another slot. (The caller checks each
     /// slot's row count against its episode.) Names what is wrong.
     pub(crate) fn check(rows: &[Rows]) -> Result<(), String> {
-        let mut base = Vec::with_capacity(rows.len());
-        let mut total = 0usize;
-        for (s, r) in rows.iter().enumerate() {
-            if !r.well_formed() {
-                return Err(format!("the kept lists of slot {s} are malformed"));
-            }
-            if !frames_fit(total, r.frames()) {
-                return Err("more frames than a task can hold".into());
-            }
-            base.push(total);
-            total += r.frames();
+        if let Some(s) = rows.iter().position(|r| !r.well_formed()) {
+            return Err(format!("the kept lists of slot {s} are malformed"));
         }
+        let Some((base, total)) = bases(rows.iter().map(Rows::frames)) else {
+            return Err("more frames than a task can hold".into());
+        };
         for (s, r) in rows.iter().enumerate() {
             let (lo, hi) = (base[s], base[s] + r.frames());
             if r.all_ids()
@@ -740,6 +757,17 @@ mod tests {
         bent[0].key.pop();
         let err = KeptLists::check(&bent).unwrap_err();
         assert!(err.contains("malformed"), "{err}");
+    }
+
+    #[test]
+    fn bases_number_each_slots_frames_after_the_slots_before() {
+        assert_eq!(bases([3, 0, 2]), Some((vec![0, 3, 3], 5)));
+        assert_eq!(bases([]), Some((vec![], 0)));
+        assert_eq!(
+            bases([MAX_TASK_FRAMES, 0]),
+            Some((vec![0, MAX_TASK_FRAMES], MAX_TASK_FRAMES))
+        );
+        assert_eq!(bases([MAX_TASK_FRAMES, 1]), None);
     }
 
     #[test]

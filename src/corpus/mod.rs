@@ -774,7 +774,9 @@ struct Member {
     corrected: Arc<[f64]>,
     num_matches: Arc<[u32]>,
     advantage: Arc<[f64]>,
-    best_kept: Vec<f64>,
+    /// As last published: a write whose positive selection leaves an episode's labels as
+    /// they were shares them with the versions before it instead of a copy per version.
+    positive: Arc<[bool]>,
     /// What it adds to its task's stats, as of its current labels.
     sums: metrics::EpisodeSums,
     info: Arc<EpisodeInfo>,
@@ -786,13 +788,15 @@ struct Member {
 const GROUND_TRUTH_RANK_FRAMES: usize = 100_000;
 
 impl Member {
-    fn metrics_view(&self) -> metrics::EpisodeView<'_> {
+    /// Its labels as the metrics read them; `best_kept` is its frames' best kept similarities
+    /// (its kept rows' [`Rows::bests`]).
+    fn metrics_view<'a>(&'a self, best_kept: &'a [f64]) -> metrics::EpisodeView<'a> {
         metrics::EpisodeView {
             g: &self.g,
             corrected: &self.corrected,
             advantage: &self.advantage,
             num_matches: &self.num_matches,
-            best_kept: &self.best_kept,
+            best_kept,
             best_any: None,
             progress_true: self.episode.progress_true.as_deref(),
         }
@@ -809,7 +813,7 @@ impl Member {
             corrected: Arc::clone(&g),
             num_matches: vec![0; n].into(),
             advantage: vec![0.0; n].into(),
-            best_kept: vec![f64::NEG_INFINITY; n],
+            positive: vec![false; n].into(),
             sums: metrics::EpisodeSums::default(),
             episode,
             g,
@@ -905,12 +909,6 @@ fn episode_of(members: &[Option<Member>], slot: Slot) -> Option<Arc<Episode>> {
 }
 
 impl TaskState {
-    /// Cuts every frame's kept list (and its room) to `cap`: at the switch to hnsw, and for
-    /// lists a checkpoint wrote with a larger cap.
-    fn cap_kept(&mut self, cap: usize) {
-        self.kept.cap_all(cap);
-    }
-
     /// Fits the bound basis (`d` directions) on the live episodes and computes the bound
     /// rows of each: at the switch to hnsw and after a checkpoint's load. Which basis is
     /// fitted changes only how many products a write skips, never its result.
@@ -958,8 +956,7 @@ impl TaskState {
 
 /// A member's vectors as held, and their dimension (for the kept lists' exact rescores).
 fn vectors_of(members: &[Option<Member>], slot: Slot) -> Option<(EmbRef<'_>, usize)> {
-    let m = members.get(slot as usize)?.as_ref()?;
-    Some((m.episode.embeddings.view(), m.episode.dim))
+    view_of(members, slot).map(|v| (v.embeddings, v.dim))
 }
 
 fn view_of(members: &[Option<Member>], slot: Slot) -> Option<EpisodeView<'_>> {
@@ -1466,7 +1463,7 @@ impl Writer {
                 let built = TaskIndex::build(ip, self.opts.params.tau, self.mp.keep, &live);
                 drop(live);
                 if let Some(m) = self.opts.params.top_m {
-                    ts.cap_kept(kept_cap(m));
+                    ts.kept.cap_all(kept_cap(m));
                 }
                 tracing::info!(
                     task = %episode_task,
@@ -1709,8 +1706,6 @@ struct FrameUpdate {
     k: u32,
     corrected: f64,
     num_matches: u32,
-    /// Best kept similarity (`-inf` if none): what coverage is read off.
-    best_kept: f64,
 }
 
 /// Recomputes a task's dirty frames, the advantages of the episodes holding them, the
@@ -1750,7 +1745,6 @@ fn relabel(
                             k,
                             corrected: own[k_],
                             num_matches: 0,
-                            best_kept: f64::NEG_INFINITY,
                         };
                     };
                     let mut exact = |id| exact_sim(ids, &vectors, (*slot, k_), id);
@@ -1774,7 +1768,6 @@ fn relabel(
                         k,
                         corrected,
                         num_matches: n as u32,
-                        best_kept: rows.best(k_),
                     }
                 })
                 .collect()
@@ -1819,7 +1812,6 @@ fn relabel(
                 for u in up {
                     corrected[u.k as usize] = u.corrected;
                     num_matches[u.k as usize] = u.num_matches;
-                    m.best_kept[u.k as usize] = u.best_kept;
                 }
                 ts.dirty_episodes.insert(*slot);
             }
@@ -1828,15 +1820,23 @@ fn relabel(
     for slot in std::mem::take(&mut ts.dirty_episodes) {
         if let Some(m) = ts.members[slot as usize].as_mut() {
             m.advantage = advantage(&m.corrected, params.horizon).into();
-            m.sums = metrics::episode_sums(&m.metrics_view(), params);
+            let best = ts.kept.rows(slot).map_or(&[][..], Rows::bests);
+            m.sums = metrics::episode_sums(&m.metrics_view(best), params);
         }
     }
     let t_frames = t0.elapsed();
-    let members: Vec<&Member> = ts
+    let slots: Vec<Slot> = ts
         .order
         .values()
+        .copied()
+        .filter(|&s| ts.members[s as usize].is_some())
+        .collect();
+    let members: Vec<&Member> = slots
+        .iter()
         .filter_map(|&s| ts.members[s as usize].as_ref())
         .collect();
+    let kept = &ts.kept;
+    let bests = |s: Slot| kept.rows(s).map_or(&[][..], Rows::bests);
     let advs: Vec<&[f64]> = members.iter().map(|m| &m.advantage[..]).collect();
     let (bracket, truth_ranks) = (&mut ts.positive_bracket, &mut ts.truth_ranks);
     let mut select = || {
@@ -1847,20 +1847,23 @@ fn relabel(
     let mut aggregate = || {
         let t = Instant::now();
         let sums: Vec<&metrics::EpisodeSums> = members.iter().map(|m| &m.sums).collect();
-        let with_truth: Vec<&Member> = members
+        let with_truth: Vec<(Slot, &Member)> = slots
             .iter()
             .copied()
-            .filter(|m| m.episode.progress_true.is_some())
+            .zip(members.iter().copied())
+            .filter(|(_, m)| m.episode.progress_true.is_some())
             .collect();
-        let truth_frames: usize = with_truth.iter().map(|m| m.g.len()).sum();
+        let truth_frames: usize = with_truth.iter().map(|(_, m)| m.g.len()).sum();
         // Ranking every frame on every write is O(N log N): past the limit, an even sample
         // of the episodes (the same ones from one write to the next while the task grows
         // slowly).
         let step = truth_frames.div_ceil(GROUND_TRUTH_RANK_FRAMES).max(1);
-        let sampled: Vec<&Member> = with_truth.iter().copied().step_by(step).collect();
-        let ids: Vec<u64> = sampled.iter().map(|m| m.seq).collect();
-        let views: Vec<metrics::EpisodeView<'_>> =
-            sampled.iter().map(|m| m.metrics_view()).collect();
+        let sampled: Vec<(Slot, &Member)> = with_truth.iter().copied().step_by(step).collect();
+        let ids: Vec<u64> = sampled.iter().map(|(_, m)| m.seq).collect();
+        let views: Vec<metrics::EpisodeView<'_>> = sampled
+            .iter()
+            .map(|&(s, m)| m.metrics_view(bests(s)))
+            .collect();
         let spearmans =
             metrics::global_spearmans_with(&views.iter().collect::<Vec<_>>(), &ids, truth_ranks);
         let stats = metrics::aggregate(task, &sums, &spearmans, params, version);
@@ -1874,10 +1877,22 @@ fn relabel(
         (select(), aggregate())
     };
     let t_selected = t0.elapsed();
+    // Each episode's positive labels are shared with its member (and so with the versions
+    // before) unless this selection changed them.
+    for (&s, p) in slots.iter().zip(positive) {
+        if let Some(m) = ts.members[s as usize].as_mut() {
+            if *m.positive != *p {
+                m.positive = p.into();
+            }
+        }
+    }
+    let members: Vec<&Member> = slots
+        .iter()
+        .filter_map(|&s| ts.members[s as usize].as_ref())
+        .collect();
     let labels: Vec<Labels> = members
         .iter()
-        .zip(positive)
-        .map(|(m, p)| Labels {
+        .map(|m| Labels {
             episode_id: m.episode.id.clone(),
             task: task.to_string(),
             corpus_version: version,
@@ -1885,7 +1900,7 @@ fn relabel(
             g: Arc::clone(&m.g),
             corrected: Arc::clone(&m.corrected),
             advantage: Arc::clone(&m.advantage),
-            positive: p,
+            positive: Arc::clone(&m.positive),
             num_matches: Arc::clone(&m.num_matches),
         })
         .collect();

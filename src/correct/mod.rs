@@ -329,7 +329,7 @@ pub fn correct_task(
             g: r.g.into(),
             corrected: r.corrected.into(),
             advantage: r.advantage.into(),
-            positive: r.positive,
+            positive: r.positive.into(),
             num_matches: r.num_matches.into(),
         })
         .collect();

@@ -365,7 +365,7 @@ mod tests {
                 g: [1.0].into(),
                 corrected: [1.0].into(),
                 advantage: [0.0].into(),
-                positive: vec![true],
+                positive: [true].into(),
                 num_matches: [0].into(),
             },
             num_frames,
