@@ -11,19 +11,50 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use urvc::bench::{bench_exact, ExactBenchConfig};
-
-/// mimalloc rather than glibc's malloc: the writer allocates per-pair results on its matching
-/// threads and frees them on its own. `urvc bench scale --episodes 1000` peaked at 1,602 MiB
-/// with glibc, 1,423 MiB with `MALLOC_ARENA_MAX=2`, 1,098 MiB with mimalloc. The
-/// `system-alloc` feature builds with the system allocator instead, for heap profilers
-/// (heaptrack) that hook malloc.
-#[cfg(not(feature = "system-alloc"))]
-#[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use urvc::correct::scaling::scaling_study;
 use urvc::correct::{correct_corpus, CorrectError, RunOptions};
 use urvc::model::{read_jsonl, Episode, Params, ReadError};
 use urvc::synth::{generate, SynthConfig};
+
+/// mimalloc rather than glibc's malloc: the writer allocates per-pair results on its matching
+/// threads and frees them on its own. In session 6 `urvc bench scale --episodes 1000` peaked
+/// at 1,602 MiB with glibc, 1,423 MiB with `MALLOC_ARENA_MAX=2`, 1,098 MiB with mimalloc.
+/// Since then the writer allocates far less per pair, and in session 12 at 2,000 episodes
+/// (four runs at once) the peaks were 1.75× the raw f16 vectors with glibc, 1.70× with
+/// `MALLOC_ARENA_MAX=2` (6% more time), 1.81× with mimalloc at its default purge delay and
+/// 1.72× with it at 0 (5% more time; the default below is 10 ms): no reason left to switch.
+/// The `system-alloc` feature builds with the system allocator instead, for heap profilers
+/// (heaptrack) that hook malloc.
+#[cfg(not(feature = "system-alloc"))]
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// `mi_option_purge_delay`: its place in mimalloc's `mi_option_e` (mimalloc.h, the same in
+/// mimalloc 2 and 3), which libmimalloc-sys leaves out of its constants.
+#[cfg(not(feature = "system-alloc"))]
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Unless `MIMALLOC_PURGE_DELAY` says otherwise, freed memory goes back to the system after
+/// 10 ms rather than mimalloc 3's default second: each write frees its scratch on several
+/// threads, and held for a second that memory adds to the next write's peak. At 1,000
+/// episodes, one run after another (bench/RESULTS.md, session 12), the peak was 1.94–1.99×
+/// the raw f16 vectors at 1000 ms, 1.92× at 100, 1.81–1.83× at 10 and 1.79–1.80× at 0, for
+/// 3% (10 ms) and 9% (0) more time than at 1000.
+#[cfg(not(feature = "system-alloc"))]
+const PURGE_DELAY_MS: std::ffi::c_long = 10;
+
+#[cfg(not(feature = "system-alloc"))]
+fn allocator_defaults() {
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: `mi_option_set` takes two integers and stores the value in mimalloc's
+        // option table; it is not thread safe, and this runs first in `main`, before any
+        // thread of this program exists.
+        unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, PURGE_DELAY_MS) };
+    }
+}
+
+#[cfg(feature = "system-alloc")]
+fn allocator_defaults() {}
 
 #[derive(Parser)]
 #[command(
@@ -552,6 +583,7 @@ impl std::fmt::Display for BadInput {
 impl std::error::Error for BadInput {}
 
 fn main() -> ExitCode {
+    allocator_defaults();
     // Colours only on a terminal: a log redirected to a file (systemd, docker, a rig's
     // supervisor) stays plain text that grep finds `key=value` in.
     tracing_subscriber::fmt()
