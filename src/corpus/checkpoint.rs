@@ -385,48 +385,7 @@ fn check(
                 .deserialize_from(read)
                 .map_err(|e| format!("{}: {e}", t.file.name))?
         };
-        let slots = file.seqs.len();
-        if file.kept.len() != slots {
-            return Err(format!(
-                "{}: kept lists for {} of {slots} slots",
-                t.task,
-                file.kept.len()
-            ));
-        }
-        for (slot, seq) in file.seqs.iter().enumerate() {
-            let Some(e) = seq.and_then(|s| by_seq.get(&s)) else {
-                continue;
-            };
-            covered += 1;
-            if e.episode.task != t.task || e.episode.len() != file.kept[slot].frames() {
-                return Err(format!(
-                    "slot {slot} of task {} does not hold episode {} as stored",
-                    t.task, e.episode.id
-                ));
-            }
-        }
-        // Each representative must lie in a frame of another slot (of an episode the store
-        // may no longer hold: those are dropped at restore).
-        KeptLists::check(&file.kept).map_err(|e| format!("{}: {e}", t.task))?;
-        if file
-            .seqs
-            .iter()
-            .zip(&file.kept)
-            .any(|(seq, r)| seq.is_none() && r.frames() > 0)
-        {
-            return Err(format!("{}: kept lists for a deleted slot", t.task));
-        }
-        if let Some(ix) = &file.index {
-            let unknown = ix.live.len() > slots
-                || ix
-                    .bands
-                    .iter()
-                    .flat_map(|b| &b.frames)
-                    .any(|f| f.slot as usize >= slots);
-            if unknown {
-                return Err(format!("{}: graph points in unknown slots", t.task));
-            }
-        }
+        covered += check_task(&t.task, &file, &by_seq)?;
         tasks.push((t.task, file));
     }
     // Stored episodes the checkpoint lacks must have come after it.
@@ -445,6 +404,58 @@ fn check(
         corpus_version: m.corpus_version,
         tasks,
     })
+}
+
+/// Whether a task's state in a checkpoint is consistent with itself and with the stored
+/// episodes (by ingest seq); the number of its slots that hold a stored episode.
+fn check_task(
+    task: &str,
+    file: &TaskFile,
+    by_seq: &HashMap<u64, &StoredEpisode>,
+) -> Result<usize, String> {
+    let mut covered = 0usize;
+    let slots = file.seqs.len();
+    if file.kept.len() != slots {
+        return Err(format!(
+            "{task}: kept lists for {} of {slots} slots",
+            file.kept.len()
+        ));
+    }
+    for (slot, seq) in file.seqs.iter().enumerate() {
+        let Some(e) = seq.and_then(|s| by_seq.get(&s)) else {
+            continue;
+        };
+        covered += 1;
+        if e.episode.task != task || e.episode.len() != file.kept[slot].frames() {
+            return Err(format!(
+                "slot {slot} of task {task} does not hold episode {} as stored",
+                e.episode.id
+            ));
+        }
+    }
+    // Each representative must lie in a frame of another slot (of an episode the store
+    // may no longer hold: those are dropped at restore).
+    KeptLists::check(&file.kept).map_err(|e| format!("{task}: {e}"))?;
+    if file
+        .seqs
+        .iter()
+        .zip(&file.kept)
+        .any(|(seq, r)| seq.is_none() && r.frames() > 0)
+    {
+        return Err(format!("{task}: kept lists for a deleted slot"));
+    }
+    if let Some(ix) = &file.index {
+        let unknown = ix.live.len() > slots
+            || ix
+                .bands
+                .iter()
+                .flat_map(|b| &b.frames)
+                .any(|f| f.slot as usize >= slots);
+        if unknown {
+            return Err(format!("{task}: graph points in unknown slots"));
+        }
+    }
+    Ok(covered)
 }
 
 /// Puts a checked checkpoint's state into a fresh writer, then brings it up to the store:
@@ -531,6 +542,7 @@ pub(super) fn restore(w: &mut Writer, ck: Checkpoint, episodes: Vec<StoredEpisod
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::Episode;
 
     fn v1(kept: Vec<Vec<Vec<(f64, Slot, u32)>>>) -> TaskFileV1 {
         TaskFileV1 {
@@ -577,5 +589,72 @@ mod tests {
                 v1(vec![vec![vec![bad]], vec![], vec![vec![], vec![], vec![]]]).into_current();
             assert!(err.is_err_and(|e| e.contains("unknown frame")), "{bad:?}");
         }
+    }
+
+    /// Slots 0 and 2 hold `eps` (seqs 10 and 11), slot 1 is deleted with `deleted_frames`
+    /// frames left in its kept lists; each episode's frame 0 keeps the other's frame 0.
+    fn task_file(eps: &[&Episode], deleted_frames: usize) -> TaskFile {
+        let rows = |n: usize, other: usize| {
+            let mut lists = vec![Vec::new(); n];
+            lists[0].push((0.9, other as FrameId));
+            Rows::from_lists(lists, None)
+        };
+        TaskFile {
+            seqs: vec![Some(10), None, Some(11)],
+            kept: vec![
+                rows(eps[0].len(), eps[0].len() + deleted_frames),
+                Rows::from_lists(vec![Vec::new(); deleted_frames], None),
+                rows(eps[1].len(), 0),
+            ],
+            index: None,
+        }
+    }
+
+    #[test]
+    fn a_task_file_is_checked_against_itself_and_the_store() {
+        let (eps, _) = crate::testutil::synth_corpus(2, 8, 6);
+        let stored: Vec<StoredEpisode> = eps
+            .into_iter()
+            .zip([10, 11])
+            .map(|(e, seq)| StoredEpisode {
+                seq,
+                version_added: seq,
+                content_hash: seq,
+                episode: Arc::new(e),
+            })
+            .collect();
+        let by_seq: HashMap<u64, &StoredEpisode> = stored.iter().map(|e| (e.seq, e)).collect();
+        let eps: Vec<&Episode> = stored.iter().map(|e| &*e.episode).collect();
+        let task = eps[0].task.clone();
+        let good = task_file(&eps, 0);
+        assert_eq!(check_task(&task, &good, &by_seq), Ok(2));
+        // A slot whose episode the store no longer holds is not covered (restore drops it).
+        let first: HashMap<u64, &StoredEpisode> = [(10, by_seq[&10])].into_iter().collect();
+        assert_eq!(check_task(&task, &good, &first), Ok(1));
+
+        let refused =
+            |task: &str, file: &TaskFile| check_task(task, file, &by_seq).expect_err("refused");
+        let deleted = refused(&task, &task_file(&eps, 1));
+        assert!(
+            deleted.ends_with("kept lists for a deleted slot"),
+            "{deleted}"
+        );
+        let mut short = task_file(&eps, 0);
+        short.kept.pop();
+        let e = refused(&task, &short);
+        assert!(e.ends_with("kept lists for 2 of 3 slots"), "{e}");
+        let e = refused("another task", &good);
+        assert!(e.contains("does not hold episode"), "{e}");
+        let mut longer = task_file(&eps, 0);
+        longer.kept[2] = Rows::from_lists(vec![Vec::new(); eps[1].len() + 1], None);
+        let e = refused(&task, &longer);
+        assert!(e.starts_with("slot 2 of task"), "{e}");
+        let mut own = task_file(&eps, 0);
+        own.kept[0] = Rows::from_lists(vec![vec![(0.9, 1)]; eps[0].len()], None);
+        let e = refused(&task, &own);
+        assert!(
+            e.contains("slot 0: a representative in an unknown frame"),
+            "{e}"
+        );
     }
 }
