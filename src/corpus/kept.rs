@@ -431,6 +431,12 @@ impl KeptLists {
         self.rows.get(slot as usize)
     }
 
+    /// The best kept similarity of each of `slot`'s frames (`-inf`: none), or nothing for a
+    /// slot without rows.
+    pub(crate) fn bests(&self, slot: Slot) -> &[f64] {
+        self.rows(slot).map_or(&[][..], Rows::bests)
+    }
+
     /// Every slot's rows, by slot.
     pub(crate) fn all_rows(&self) -> &[Rows] {
         &self.rows

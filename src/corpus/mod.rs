@@ -1820,8 +1820,7 @@ fn relabel(
     for slot in std::mem::take(&mut ts.dirty_episodes) {
         if let Some(m) = ts.members[slot as usize].as_mut() {
             m.advantage = advantage(&m.corrected, params.horizon).into();
-            let best = ts.kept.rows(slot).map_or(&[][..], Rows::bests);
-            m.sums = metrics::episode_sums(&m.metrics_view(best), params);
+            m.sums = metrics::episode_sums(&m.metrics_view(ts.kept.bests(slot)), params);
         }
     }
     let t_frames = t0.elapsed();
@@ -1836,7 +1835,6 @@ fn relabel(
         .filter_map(|&s| ts.members[s as usize].as_ref())
         .collect();
     let kept = &ts.kept;
-    let bests = |s: Slot| kept.rows(s).map_or(&[][..], Rows::bests);
     let advs: Vec<&[f64]> = members.iter().map(|m| &m.advantage[..]).collect();
     let (bracket, truth_ranks) = (&mut ts.positive_bracket, &mut ts.truth_ranks);
     let mut select = || {
@@ -1862,7 +1860,7 @@ fn relabel(
         let ids: Vec<u64> = sampled.iter().map(|(_, m)| m.seq).collect();
         let views: Vec<metrics::EpisodeView<'_>> = sampled
             .iter()
-            .map(|&(s, m)| m.metrics_view(bests(s)))
+            .map(|&(s, m)| m.metrics_view(kept.bests(s)))
             .collect();
         let spearmans =
             metrics::global_spearmans_with(&views.iter().collect::<Vec<_>>(), &ids, truth_ranks);
@@ -1878,48 +1876,34 @@ fn relabel(
     };
     let t_selected = t0.elapsed();
     // Each episode's positive labels are shared with its member (and so with the versions
-    // before) unless this selection changed them.
+    // before) unless this selection changed them; then its labels, in slot order.
+    let mut labels = HashMap::with_capacity(slots.len());
     for (&s, p) in slots.iter().zip(positive) {
-        if let Some(m) = ts.members[s as usize].as_mut() {
-            if *m.positive != *p {
-                m.positive = p.into();
-            }
+        let Some(m) = ts.members[s as usize].as_mut() else {
+            continue;
+        };
+        if *m.positive != *p {
+            m.positive = p.into();
         }
+        let m = &*m;
+        let entry = LabelsEntry {
+            labels: Labels {
+                episode_id: m.episode.id.clone(),
+                task: task.to_string(),
+                corpus_version: version,
+                frame_index: Arc::clone(&m.frame_index),
+                g: Arc::clone(&m.g),
+                corrected: Arc::clone(&m.corrected),
+                advantage: Arc::clone(&m.advantage),
+                positive: Arc::clone(&m.positive),
+                num_matches: Arc::clone(&m.num_matches),
+            },
+            seq: m.seq,
+            episode: Arc::clone(&m.episode),
+            json: OnceLock::new(),
+        };
+        labels.insert(m.episode.id.clone(), Arc::new(entry));
     }
-    let members: Vec<&Member> = slots
-        .iter()
-        .filter_map(|&s| ts.members[s as usize].as_ref())
-        .collect();
-    let labels: Vec<Labels> = members
-        .iter()
-        .map(|m| Labels {
-            episode_id: m.episode.id.clone(),
-            task: task.to_string(),
-            corpus_version: version,
-            frame_index: Arc::clone(&m.frame_index),
-            g: Arc::clone(&m.g),
-            corrected: Arc::clone(&m.corrected),
-            advantage: Arc::clone(&m.advantage),
-            positive: Arc::clone(&m.positive),
-            num_matches: Arc::clone(&m.num_matches),
-        })
-        .collect();
-    let t_labels = t0.elapsed();
-    let labels = labels
-        .into_iter()
-        .zip(&members)
-        .map(|(l, m)| {
-            (
-                l.episode_id.clone(),
-                Arc::new(LabelsEntry {
-                    labels: l,
-                    seq: m.seq,
-                    episode: Arc::clone(&m.episode),
-                    json: OnceLock::new(),
-                }),
-            )
-        })
-        .collect();
     tracing::debug!(
         task,
         version,
@@ -1927,8 +1911,7 @@ fn relabel(
         positive_ms = positive_took.as_secs_f64() * 1e3,
         stats_ms = stats_took.as_secs_f64() * 1e3,
         selected_ms = (t_selected - t_frames).as_secs_f64() * 1e3,
-        labels_ms = (t_labels - t_selected).as_secs_f64() * 1e3,
-        entries_ms = (t0.elapsed() - t_labels).as_secs_f64() * 1e3,
+        labels_ms = (t0.elapsed() - t_selected).as_secs_f64() * 1e3,
         "relabelled"
     );
     TaskSnapshot {
