@@ -53,8 +53,8 @@ fn hnsw_labels_agree_with_exact_within_the_stated_bound() {
         ..Params::default()
     };
     let exact = run(&eps, &params, Engine::Exact);
-    // Every 3rd frame indexed: these episodes have 40 frames, and the default (every 6th,
-    // for 150-frame recordings) would leave 7 points per episode.
+    // Every 3rd frame indexed: these episodes have 40 frames, and the default (every 8th,
+    // for 150-frame recordings) would leave 6 points per episode.
     let ip = IndexParams {
         insert_stride: 3,
         ..small_index()

@@ -111,8 +111,9 @@ impl Default for IndexParams {
             ef_construction: 32,
             ef_search: 64,
             // At 1,000 episodes 32 nominations per query frame reached a recall of 0.932
-            // and 64 reached 0.975 (target 0.95; bench/RESULTS.md).
-            episodes_per_query: 64,
+            // and 64 reached 0.975 (target 0.95; bench/RESULTS.md). 56 with every 8th frame
+            // indexed: see `insert_stride`.
+            episodes_per_query: 56,
             query_stride: 3,
             // Whole episodes: at 300 episodes a radius of 0.2 / 0.1 / 0.05 cost 0.03 / 0.05 /
             // 0.06 of recall (bench/RESULTS.md), which the recall target cannot spare.
@@ -126,8 +127,11 @@ impl Default for IndexParams {
             // 6 rather than 2 or 3: half the points, and a query's nearest frames then span
             // more distinct episodes, so recall rose (at 1,000 episodes, f16: 0.9744 at 3,
             // 0.9839 at 6; at 2,000 the label error fell from 0.0015 to 0.0011;
-            // bench/RESULTS.md, sessions 6 and 8).
-            insert_stride: 6,
+            // bench/RESULTS.md, sessions 6 and 8). 8 with 56 nominations rather than 6 with
+            // 64: a fourth fewer graph points for the same pairs matched and recall at 1,000
+            // episodes (0.800 of exact's pairs against 0.796, recall 0.9878 against 0.9888),
+            // 0.027x the raw vectors less memory and 0.97x the time at 2,000 (session 14).
+            insert_stride: 8,
             fit_frames: 8192,
             rebuild_dead_share: 0.25,
         }
