@@ -421,29 +421,28 @@ fn check_task(
             file.kept.len()
         ));
     }
-    for (slot, seq) in file.seqs.iter().enumerate() {
-        let Some(e) = seq.and_then(|s| by_seq.get(&s)) else {
-            continue;
-        };
-        covered += 1;
-        if e.episode.task != task || e.episode.len() != file.kept[slot].frames() {
-            return Err(format!(
-                "slot {slot} of task {task} does not hold episode {} as stored",
-                e.episode.id
-            ));
+    for (slot, (seq, rows)) in file.seqs.iter().zip(&file.kept).enumerate() {
+        match seq.map(|s| by_seq.get(&s)) {
+            // A deleted slot holds no frames.
+            None if rows.frames() > 0 => {
+                return Err(format!("{task}: kept lists for a deleted slot"));
+            }
+            // Deleted, or deleted since the checkpoint (restore drops it).
+            None | Some(None) => {}
+            Some(Some(e)) => {
+                covered += 1;
+                if e.episode.task != task || e.episode.len() != rows.frames() {
+                    return Err(format!(
+                        "slot {slot} of task {task} does not hold episode {} as stored",
+                        e.episode.id
+                    ));
+                }
+            }
         }
     }
     // Each representative must lie in a frame of another slot (of an episode the store
     // may no longer hold: those are dropped at restore).
     KeptLists::check(&file.kept).map_err(|e| format!("{task}: {e}"))?;
-    if file
-        .seqs
-        .iter()
-        .zip(&file.kept)
-        .any(|(seq, r)| seq.is_none() && r.frames() > 0)
-    {
-        return Err(format!("{task}: kept lists for a deleted slot"));
-    }
     if let Some(ix) = &file.index {
         let unknown = ix.live.len() > slots
             || ix
