@@ -72,6 +72,10 @@ pub struct ScaleReport {
     /// file removed so that the hnsw state must be loaded from the checkpoint (or, with the
     /// exact engine, recomputed from the store).
     pub restart_seconds: f64,
+    /// The resident peak of the restart alone, MiB: from after the shutdown (the peak reset,
+    /// see [`reset_peak_rss`]) until the restarted corpus can serve. `None` where the kernel
+    /// would not reset the peak.
+    pub restart_peak_rss_mib: Option<f64>,
     /// The restarted corpus's labels against exact ones on a sample of episodes
     /// ([`crate::audit`]), after the peak was read.
     pub audit: Option<crate::audit::TaskAudit>,
@@ -88,6 +92,12 @@ pub fn peak_rss_mib() -> f64 {
                 .and_then(|kb| kb.parse::<f64>().ok())
         })
         .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// Resets the process's peak resident set to what is resident now (Linux ≥ 4.0: `5` written
+/// to `/proc/self/clear_refs`); false where that is refused.
+pub fn reset_peak_rss() -> bool {
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
 }
 
 /// The `q`-quantile of `sorted` (ascending) by the nearest-rank rule: the smallest value with
@@ -202,10 +212,12 @@ pub fn bench_scale(
     let shutdown_seconds = t.elapsed().as_secs_f64();
     let peak = peak_rss_mib();
     let _ = std::fs::remove_file(cfg.data_dir.join("labels-at-shutdown.json"));
+    let reset = reset_peak_rss();
     let t = Instant::now();
     let opened = Store::open_at(&cfg.data_dir, cfg.vectors).map_err(|e| e.to_string())?;
     let (handle, writer, _) = corpus::start(opened, opts).map_err(|e| e.to_string())?;
     let restart_seconds = t.elapsed().as_secs_f64();
+    let restart_peak_rss_mib = reset.then(peak_rss_mib);
     let audit = if cfg.audit > 0 {
         let snap = handle.latest();
         snap.tasks
@@ -231,6 +243,7 @@ pub fn bench_scale(
         memory_ratio: peak / raw.max(1e-9),
         shutdown_seconds,
         restart_seconds,
+        restart_peak_rss_mib,
         audit,
     })
 }

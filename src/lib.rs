@@ -23,7 +23,8 @@
 //! - [`vectors`]: embeddings held as f32 or, with `engine.vectors = "f16"`, rounded to f16
 //!   once where they enter (half the memory; the one place labels change).
 //! - [`store`]: durable state — SQLite for episodes, versions and stats history, append-only
-//!   vector segments read through mmap; fsync before acknowledgement, orphans trimmed at open.
+//!   vector segments read once at start (reads, not a map: see `store::segment`); fsync
+//!   before acknowledgement, orphans trimmed at open.
 //! - [`corpus`]: the single writer that applies ingests and deletions incrementally (equal to
 //!   the batch engine) and publishes immutable versions that readers never wait for.
 //! - [`api`]: the axum HTTP service of SPEC §5 (`urvc serve`), thin over [`corpus`]: routes,

@@ -1152,6 +1152,12 @@ fn run(cli: Cli) -> Result<()> {
                 "total {:.0} s; peak RSS {:.0} MiB = {:.2} × the raw f16 vectors; shutdown {:.1} s, restart {:.1} s",
                 r.total_seconds, r.peak_rss_mib, r.memory_ratio, r.shutdown_seconds, r.restart_seconds
             );
+            if let Some(p) = r.restart_peak_rss_mib {
+                eprintln!(
+                    "restart peak RSS {p:.0} MiB = {:.2} × the raw f16 vectors",
+                    p / r.raw_f16_mib.max(1e-9)
+                );
+            }
             if let Some(a) = &r.audit {
                 eprintln!(
                     "audit ({} episodes, {} frames, {:.0} s): |served − exact| mean {:.5}, p99 {:.4}, max {:.4}, share > 0.01 {:.4}",

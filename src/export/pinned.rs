@@ -13,8 +13,6 @@
 //! beside a live `urvc serve` (SQLite's WAL lets it read while the service commits).
 
 use std::collections::HashMap;
-use std::fs::File;
-use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
 use rusqlite::{params, Connection, OpenFlags, OptionalExtension};
@@ -22,6 +20,7 @@ use rusqlite::{params, Connection, OpenFlags, OptionalExtension};
 use super::{ExportCorpus, ExportEpisode, ExportError, ExportTask};
 use crate::correct::{correct_task, Engine, RunOptions};
 use crate::model::{Episode, Params, Precision};
+use crate::store::segment::SegmentFiles;
 use crate::store::{decode_episode, Row, EPISODE_COLUMNS};
 
 fn store_err(dir: &Path, message: impl std::fmt::Display) -> ExportError {
@@ -144,7 +143,7 @@ impl StoreAtRest {
             params_of.insert(r.task.clone(), (params, engine_of(stats.as_ref()), vectors));
         }
         drop(tx);
-        let mut files: HashMap<u32, File> = HashMap::new();
+        let mut files = SegmentFiles::new(&self.dir.join("segments"));
         let mut episodes = Vec::with_capacity(rows.len());
         let mut order = Vec::with_capacity(rows.len());
         for row in rows {
@@ -197,33 +196,22 @@ impl StoreAtRest {
     }
 
     /// Reads one row's vectors from its segment and checks the episode against its hash.
-    fn read_episode(
-        &self,
-        row: Row,
-        files: &mut HashMap<u32, File>,
-    ) -> Result<Episode, ExportError> {
+    fn read_episode(&self, row: Row, files: &mut SegmentFiles) -> Result<Episode, ExportError> {
         let bad = |what: &str| {
             store_err(
                 &self.dir,
                 format!("episode {:?} (seq {}): {what}", row.id, row.seq),
             )
         };
-        let file = match files.entry(row.segment) {
-            std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
-            std::collections::hash_map::Entry::Vacant(slot) => {
-                let path = self
-                    .dir
-                    .join("segments")
-                    .join(format!("{:06}.vec", row.segment));
-                slot.insert(
-                    File::open(&path)
-                        .map_err(|e| store_err(&self.dir, format!("{}: {e}", path.display())))?,
-                )
-            }
-        };
         let mut bytes = vec![0u8; row.vector_bytes()];
-        file.read_exact_at(&mut bytes, row.offset)
-            .map_err(|e| bad(&format!("reading its vectors: {e}")))?;
+        files
+            .read(row.segment, row.offset, &mut bytes)
+            .map_err(|e| {
+                bad(&format!(
+                    "reading its vectors from {}: {e}",
+                    files.path(row.segment).display()
+                ))
+            })?;
         let episode = decode_episode(&row, &bytes).map_err(bad)?;
         Ok(episode)
     }

@@ -1,5 +1,5 @@
 //! Durable state: SQLite (schema in `migrations/`) for tasks, episodes, corpus versions and
-//! the stats history, and append-only vector segments ([`segment`]) read through mmap;
+//! the stats history, and append-only vector segments ([`segment`]) read back at open;
 //! [`thumbnails`] keeps the frame previews of episodes that came from images.
 //!
 //! An ingest is one durable step: the vectors are appended and fsynced first, then the
@@ -22,7 +22,7 @@ use rusqlite::{params, Connection, OptionalExtension};
 use rusqlite_migration::{Migrations, M};
 
 use crate::model::{Episode, Precision};
-use segment::Segments;
+use segment::{SegmentFiles, Segments};
 
 /// Why the store failed; each names the file or the row at fault.
 #[derive(Debug, thiserror::Error)]
@@ -305,16 +305,11 @@ impl Store {
             let it = stmt.query_map([], Row::from_sql)?;
             it.collect::<Result<_, _>>()?
         };
-        let mut maps: HashMap<u32, memmap2::Mmap> = HashMap::new();
+        let mut files = SegmentFiles::new(&dir.join("segments"));
+        let mut bytes = Vec::new();
         let mut episodes = Vec::with_capacity(rows.len());
         for row in rows {
-            let map = match maps.entry(row.segment) {
-                std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
-                std::collections::hash_map::Entry::Vacant(v) => {
-                    v.insert(segments.map(row.segment)?)
-                }
-            };
-            episodes.push(row_to_episode(row, map, precision)?);
+            episodes.push(row_to_episode(row, &mut files, &mut bytes, precision)?);
         }
         Ok(Opened {
             store: Store {
@@ -429,13 +424,27 @@ impl Store {
     }
 }
 
-fn row_to_episode(row: Row, map: &[u8], precision: Precision) -> Result<StoredEpisode, StoreError> {
+/// The episode of `row`, its vectors read from the segments through `bytes` (a buffer
+/// reused across rows).
+fn row_to_episode(
+    row: Row,
+    files: &mut SegmentFiles,
+    bytes: &mut Vec<u8>,
+    precision: Precision,
+) -> Result<StoredEpisode, StoreError> {
     let bad =
         |what: &str| StoreError::Corrupt(format!("episode {:?} (seq {}): {what}", row.id, row.seq));
-    let start = row.offset as usize;
-    let bytes = map
-        .get(start..start + row.vector_bytes())
-        .ok_or_else(|| bad("vectors lie past the end of their segment"))?;
+    bytes.resize(row.vector_bytes(), 0);
+    files
+        .read(row.segment, row.offset, bytes)
+        .map_err(|e| match e.kind() {
+            std::io::ErrorKind::UnexpectedEof => bad("vectors lie past the end of their segment"),
+            _ => StoreError::Io {
+                path: files.path(row.segment),
+                what: "reading".into(),
+                source: e,
+            },
+        })?;
     let episode = decode_episode(&row, bytes).map_err(bad)?;
     let hash = content_hash(&episode);
     let episode = episode.with_precision(precision);

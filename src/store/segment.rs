@@ -3,11 +3,11 @@
 //! points at them is committed, so a crash can leave only unreferenced bytes at a segment's
 //! end, which [`Segments::open`] trims.
 
+use std::collections::HashMap;
 use std::fs::{File, OpenOptions};
 use std::io::Write;
+use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
-
-use memmap2::Mmap;
 
 use super::StoreError;
 
@@ -126,14 +126,44 @@ impl Segments {
             offset,
         })
     }
+}
 
-    /// Maps segment `id` for reading.
-    pub fn map(&self, id: u32) -> Result<Mmap, StoreError> {
-        let path = seg_path(&self.dir, id);
-        let f = File::open(&path).map_err(|e| io_err(&path, "opening", e))?;
-        // SAFETY: segments are append-only and this process is their only writer (the data
-        // directory is locked); mapped bytes below the referenced end never change.
-        unsafe { Mmap::map(&f) }.map_err(|e| io_err(&path, "mapping", e))
+/// Reads vectors back from the segments of a directory, each file opened once.
+///
+/// Why reads and not a map: at start the store reads every live episode's vectors, 4.4 GB
+/// of f32 at 10^4 episodes of 150 × 768. Mapped, every page read stayed in the process's
+/// resident set until the map was dropped at the end of the load, so a restart peaked at
+/// twice the memory the service held while it streamed (bench/RESULTS.md, session 15). A
+/// read into a buffer leaves the pages to the kernel's page cache, outside the process.
+pub struct SegmentFiles {
+    dir: PathBuf,
+    files: HashMap<u32, File>,
+}
+
+impl SegmentFiles {
+    /// The segments in `dir` (the store's `segments/` directory).
+    pub fn new(dir: &Path) -> Self {
+        SegmentFiles {
+            dir: dir.to_path_buf(),
+            files: HashMap::new(),
+        }
+    }
+
+    /// Segment `id`'s file.
+    pub fn path(&self, id: u32) -> PathBuf {
+        seg_path(&self.dir, id)
+    }
+
+    /// Fills `out` with the bytes at `offset` of segment `id` (`UnexpectedEof`: the
+    /// segment ends before them).
+    pub fn read(&mut self, id: u32, offset: u64, out: &mut [u8]) -> std::io::Result<()> {
+        let file = match self.files.entry(id) {
+            std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
+            std::collections::hash_map::Entry::Vacant(v) => {
+                v.insert(File::open(seg_path(&self.dir, id))?)
+            }
+        };
+        file.read_exact_at(out, offset)
     }
 }
 
@@ -156,4 +186,34 @@ fn open_append(dir: &Path, id: u32) -> Result<(File, u64), StoreError> {
             .map_err(|e| io_err(dir, "syncing", e))?;
     }
     Ok((file, len))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reads_give_back_what_appends_wrote_and_name_a_short_segment() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let seg = dir.path().join("segments");
+        let (mut s, trimmed) = Segments::open(&seg, |_| Ok(0)).expect("open");
+        assert_eq!(trimmed, 0);
+        let a = s.append(&[1, 2, 3, 4]).expect("append");
+        let b = s.append(&[5, 6]).expect("append");
+        assert_eq!((a.segment, a.offset, b.offset), (b.segment, 0, 4));
+
+        let mut files = SegmentFiles::new(&seg);
+        let mut out = [0u8; 2];
+        files.read(b.segment, b.offset, &mut out).expect("read");
+        assert_eq!(out, [5, 6]);
+        let mut out = [0u8; 3];
+        files.read(a.segment, 1, &mut out).expect("read");
+        assert_eq!(out, [2, 3, 4]);
+        // Past the end, and a segment that is not there.
+        let e = files.read(a.segment, 5, &mut out).expect_err("short");
+        assert_eq!(e.kind(), std::io::ErrorKind::UnexpectedEof);
+        let e = files.read(a.segment + 1, 0, &mut out).expect_err("missing");
+        assert_eq!(e.kind(), std::io::ErrorKind::NotFound);
+        assert!(files.path(7).ends_with("000007.vec"));
+    }
 }
