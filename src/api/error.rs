@@ -127,3 +127,33 @@ impl IntoResponse for ApiError {
         r
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A task past its 31-bit frame ids is 507 `task_full`, naming the task and the count,
+    /// and saying that nothing was stored (the corpus refuses before the store is touched).
+    /// The corpus's own check is `kept::frames_fit`, tested at its boundary; reaching it over
+    /// HTTP would take 2^31 frames.
+    #[test]
+    fn a_full_task_is_507_task_full_naming_the_task() {
+        let e = ApiError::from(CorpusError::TaskFull {
+            task: "pick".into(),
+            frames: 1 << 31,
+        });
+        assert_eq!(e.status, StatusCode::INSUFFICIENT_STORAGE);
+        assert_eq!(e.code, "task_full");
+        assert!(
+            e.message
+                .starts_with("task \"pick\" would hold 2147483648 frames"),
+            "{}",
+            e.message
+        );
+        assert!(
+            e.message.contains("nothing of it was stored"),
+            "{}",
+            e.message
+        );
+    }
+}
