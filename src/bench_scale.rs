@@ -74,8 +74,12 @@ pub struct ScaleReport {
     pub restart_seconds: f64,
     /// The resident peak of the restart alone, MiB: from after the shutdown (the peak reset,
     /// see [`reset_peak_rss`]) until the restarted corpus can serve. `None` where the kernel
-    /// would not reset the peak.
+    /// would not reset the peak. It includes what was still resident when the restart began
+    /// (`rss_before_restart_mib`): what the allocator kept of the first corpus, and the
+    /// process's own code and stacks.
     pub restart_peak_rss_mib: Option<f64>,
+    /// The resident set after the shutdown, before the restart (VmRSS), MiB.
+    pub rss_before_restart_mib: f64,
     /// The restarted corpus's labels against exact ones on a sample of episodes
     /// ([`crate::audit`]), after the peak was read.
     pub audit: Option<crate::audit::TaskAudit>,
@@ -83,11 +87,21 @@ pub struct ScaleReport {
 
 /// The process's peak resident set (VmHWM), MiB; 0 where /proc is not readable.
 pub fn peak_rss_mib() -> f64 {
+    status_mib("VmHWM:")
+}
+
+/// The process's resident set now (VmRSS), MiB; 0 where /proc is not readable.
+pub fn rss_mib() -> f64 {
+    status_mib("VmRSS:")
+}
+
+/// A `kB` line of `/proc/self/status`, in MiB (0 where it cannot be read).
+fn status_mib(key: &str) -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
             s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
+                .find(|l| l.starts_with(key))
                 .and_then(|l| l.split_whitespace().nth(1))
                 .and_then(|kb| kb.parse::<f64>().ok())
         })
@@ -212,6 +226,7 @@ pub fn bench_scale(
     let shutdown_seconds = t.elapsed().as_secs_f64();
     let peak = peak_rss_mib();
     let _ = std::fs::remove_file(cfg.data_dir.join("labels-at-shutdown.json"));
+    let rss_before_restart_mib = rss_mib();
     let reset = reset_peak_rss();
     let t = Instant::now();
     let opened = Store::open_at(&cfg.data_dir, cfg.vectors).map_err(|e| e.to_string())?;
@@ -244,6 +259,7 @@ pub fn bench_scale(
         shutdown_seconds,
         restart_seconds,
         restart_peak_rss_mib,
+        rss_before_restart_mib,
         audit,
     })
 }

@@ -1154,8 +1154,9 @@ fn run(cli: Cli) -> Result<()> {
             );
             if let Some(p) = r.restart_peak_rss_mib {
                 eprintln!(
-                    "restart peak RSS {p:.0} MiB = {:.2} × the raw f16 vectors",
-                    p / r.raw_f16_mib.max(1e-9)
+                    "restart peak RSS {p:.0} MiB = {:.2} × the raw f16 vectors ({:.0} MiB resident when it began)",
+                    p / r.raw_f16_mib.max(1e-9),
+                    r.rss_before_restart_mib
                 );
             }
             if let Some(a) = &r.audit {
