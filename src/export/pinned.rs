@@ -20,8 +20,7 @@ use rusqlite::{params, Connection, OpenFlags, OptionalExtension};
 use super::{ExportCorpus, ExportEpisode, ExportError, ExportTask};
 use crate::correct::{correct_task, Engine, RunOptions};
 use crate::model::{Episode, Params, Precision};
-use crate::store::segment::SegmentFiles;
-use crate::store::{decode_episode, Row, EPISODE_COLUMNS};
+use crate::store::{decode_episode, read_vectors, Row, SegmentFiles, EPISODE_COLUMNS};
 
 fn store_err(dir: &Path, message: impl std::fmt::Display) -> ExportError {
     ExportError::Store {
@@ -144,12 +143,16 @@ impl StoreAtRest {
         }
         drop(tx);
         let mut files = SegmentFiles::new(&self.dir.join("segments"));
+        let mut bytes = Vec::new();
         let mut episodes = Vec::with_capacity(rows.len());
         let mut order = Vec::with_capacity(rows.len());
         for row in rows {
             order.push(row.id.clone());
             let vectors = params_of.get(&row.task).map_or(Precision::F32, |p| p.2);
-            episodes.push(self.read_episode(row, &mut files)?.with_precision(vectors));
+            episodes.push(
+                self.read_episode(row, &mut files, &mut bytes)?
+                    .with_precision(vectors),
+            );
         }
         let mut tasks = std::collections::BTreeMap::new();
         let mut by_task: std::collections::BTreeMap<&str, Vec<&Episode>> = Default::default();
@@ -196,23 +199,26 @@ impl StoreAtRest {
     }
 
     /// Reads one row's vectors from its segment and checks the episode against its hash.
-    fn read_episode(&self, row: Row, files: &mut SegmentFiles) -> Result<Episode, ExportError> {
+    /// `bytes` is a buffer reused across rows.
+    fn read_episode(
+        &self,
+        row: Row,
+        files: &mut SegmentFiles,
+        bytes: &mut Vec<u8>,
+    ) -> Result<Episode, ExportError> {
         let bad = |what: &str| {
             store_err(
                 &self.dir,
                 format!("episode {:?} (seq {}): {what}", row.id, row.seq),
             )
         };
-        let mut bytes = vec![0u8; row.vector_bytes()];
-        files
-            .read(row.segment, row.offset, &mut bytes)
-            .map_err(|e| {
-                bad(&format!(
-                    "reading its vectors from {}: {e}",
-                    files.path(row.segment).display()
-                ))
-            })?;
-        let episode = decode_episode(&row, &bytes).map_err(bad)?;
+        let bytes = read_vectors(files, &row, bytes).map_err(|e| {
+            bad(&format!(
+                "reading its vectors from {}: {e}",
+                files.path(row.segment).display()
+            ))
+        })?;
+        let episode = decode_episode(&row, bytes).map_err(bad)?;
         Ok(episode)
     }
 }

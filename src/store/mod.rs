@@ -22,7 +22,8 @@ use rusqlite::{params, Connection, OptionalExtension};
 use rusqlite_migration::{Migrations, M};
 
 use crate::model::{Episode, Precision};
-use segment::{SegmentFiles, Segments};
+pub(crate) use segment::SegmentFiles;
+use segment::Segments;
 
 /// Why the store failed; each names the file or the row at fault.
 #[derive(Debug, thiserror::Error)]
@@ -305,7 +306,7 @@ impl Store {
             let it = stmt.query_map([], Row::from_sql)?;
             it.collect::<Result<_, _>>()?
         };
-        let mut files = SegmentFiles::new(&dir.join("segments"));
+        let mut files = segments.files();
         let mut bytes = Vec::new();
         let mut episodes = Vec::with_capacity(rows.len());
         for row in rows {
@@ -424,6 +425,17 @@ impl Store {
     }
 }
 
+/// Reads `row`'s vectors from its segment into `buf` (resized to them) and returns them.
+pub(crate) fn read_vectors<'b>(
+    files: &mut SegmentFiles,
+    row: &Row,
+    buf: &'b mut Vec<u8>,
+) -> std::io::Result<&'b [u8]> {
+    buf.resize(row.vector_bytes(), 0);
+    files.read(row.segment, row.offset, buf)?;
+    Ok(buf)
+}
+
 /// The episode of `row`, its vectors read from the segments through `bytes` (a buffer
 /// reused across rows).
 fn row_to_episode(
@@ -434,17 +446,14 @@ fn row_to_episode(
 ) -> Result<StoredEpisode, StoreError> {
     let bad =
         |what: &str| StoreError::Corrupt(format!("episode {:?} (seq {}): {what}", row.id, row.seq));
-    bytes.resize(row.vector_bytes(), 0);
-    files
-        .read(row.segment, row.offset, bytes)
-        .map_err(|e| match e.kind() {
-            std::io::ErrorKind::UnexpectedEof => bad("vectors lie past the end of their segment"),
-            _ => StoreError::Io {
-                path: files.path(row.segment),
-                what: "reading".into(),
-                source: e,
-            },
-        })?;
+    let bytes = read_vectors(files, &row, bytes).map_err(|e| match e.kind() {
+        std::io::ErrorKind::UnexpectedEof => bad("vectors lie past the end of their segment"),
+        _ => StoreError::Io {
+            path: files.path(row.segment),
+            what: "reading".into(),
+            source: e,
+        },
+    })?;
     let episode = decode_episode(&row, bytes).map_err(bad)?;
     let hash = content_hash(&episode);
     let episode = episode.with_precision(precision);
@@ -545,5 +554,34 @@ mod tests {
         assert!(matches!(Store::open(&dir), Err(StoreError::Locked(_))));
         drop(opened);
         std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_segment_shorter_than_its_rows_is_refused_by_name_and_left_as_it_is() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let a = episode("a");
+        {
+            let mut s = Store::open(dir.path()).unwrap().store;
+            s.ingest(&[(&a, content_hash(&a))], 1).unwrap();
+        }
+        let seg = dir.path().join("segments/000001.vec");
+        let len = std::fs::metadata(&seg).unwrap().len();
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open(&seg)
+            .unwrap()
+            .set_len(len - 4)
+            .unwrap();
+        let e = Store::open(dir.path()).err().expect("refused").to_string();
+        assert!(e.starts_with("store is corrupt: segment "), "{e}");
+        assert!(e.contains("000001.vec"), "{e}");
+        assert!(
+            e.ends_with(&format!(
+                "is {} bytes but rows point up to byte {len}",
+                len - 4
+            )),
+            "{e}"
+        );
+        assert_eq!(std::fs::metadata(&seg).unwrap().len(), len - 4);
     }
 }

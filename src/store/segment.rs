@@ -126,6 +126,11 @@ impl Segments {
             offset,
         })
     }
+
+    /// A reader of these segments.
+    pub fn files(&self) -> SegmentFiles {
+        SegmentFiles::new(&self.dir)
+    }
 }
 
 /// Reads vectors back from the segments of a directory, each file opened once.
