@@ -4,10 +4,11 @@
 //! each, so that no server has to start.
 
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::{Command, Output, Stdio};
+use std::sync::{Mutex, MutexGuard};
 
 use urvc::model::{validate, Episode};
-use urvc::store::{content_hash, Store};
+use urvc::store::{content_hash, Opened, Store};
 use urvc::synth::{generate, SynthConfig};
 
 const BIN: &str = env!("CARGO_BIN_EXE_urvc");
@@ -32,14 +33,35 @@ fn episodes(prefix: &str, episodes: usize, dim: usize, seed: u64) -> Vec<Episode
     .collect()
 }
 
+/// Taken while this process holds a store open and while it spawns a child, so the two never
+/// overlap. A child holds a copy of every descriptor of ours from the fork until its exec
+/// (close-on-exec closes them only then), and an `flock` lasts while any copy is open: a
+/// store that one test drops while another test is spawning `urvc` stays locked for that
+/// moment, and the next open of it, in the test or in the child, is refused as `Locked`.
+/// CI saw exactly that once.
+static FORK: Mutex<()> = Mutex::new(());
+
+fn fork_guard() -> MutexGuard<'static, ()> {
+    // A test that panicked while holding it left nothing half-done that the guard protects.
+    FORK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// Runs `f` on the store in `data` (created if needed), with no child being spawned meanwhile;
+/// the store is closed when this returns.
+fn with_store<R>(data: &Path, f: impl FnOnce(Opened) -> R) -> R {
+    let _turn = fork_guard();
+    f(Store::open(data).expect("open the store"))
+}
+
 /// Stores `episodes` in the data directory `data` as one corpus version.
 fn store(data: &Path, episodes: &[Episode]) {
-    let opened = Store::open(data).expect("open the store");
-    let mut store = opened.store;
-    let batch: Vec<(&Episode, u64)> = episodes.iter().map(|e| (e, content_hash(e))).collect();
-    store
-        .ingest(&batch, opened.version + 1)
-        .expect("store the episodes");
+    with_store(data, |opened| {
+        let mut store = opened.store;
+        let batch: Vec<(&Episode, u64)> = episodes.iter().map(|e| (e, content_hash(e))).collect();
+        store
+            .ingest(&batch, opened.version + 1)
+            .expect("store the episodes");
+    });
 }
 
 /// `urvc audit --data-dir data` with `extra`, away from any `URVC_*` of the caller's.
@@ -52,8 +74,15 @@ fn audit(data: &Path, extra: &[&str]) -> Output {
         }
     }
     cmd.env("RUST_LOG", "warn")
-        .output()
-        .expect("run urvc audit")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    // `spawn` returns once the child has exec'd (or failed to), so our descriptors are
+    // closed in it by then.
+    let child = {
+        let _turn = fork_guard();
+        cmd.spawn().expect("run urvc audit")
+    };
+    child.wait_with_output().expect("wait for urvc audit")
 }
 
 /// Asserts that `out` is a refusal with the input-error status whose message holds every one
@@ -92,20 +121,19 @@ fn a_data_directory_without_live_episodes_is_refused_by_name() {
     let tmp = tempdir();
     // A store that never took an episode.
     let fresh = tmp.path().join("fresh");
-    drop(Store::open(&fresh).expect("open the store"));
+    with_store(&fresh, drop);
     let out = audit(&fresh, &[]);
     refused(&out, &[&fresh.display().to_string(), "no episodes"]);
     // A store whose only episode was deleted: deleted episodes are not audited.
     let emptied = tmp.path().join("emptied");
     let one = episodes("", 1, 8, 1);
     store(&emptied, &one);
-    {
-        let opened = Store::open(&emptied).expect("reopen the store");
+    with_store(&emptied, |opened| {
         let mut s = opened.store;
         assert!(s
             .delete(&one[0].id, opened.version + 1)
             .expect("delete the episode"));
-    }
+    });
     let out = audit(&emptied, &[]);
     refused(&out, &[&emptied.display().to_string(), "no episodes"]);
 }
