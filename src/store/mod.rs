@@ -285,9 +285,7 @@ impl Store {
                 let (s, end) = row?;
                 ends.insert(s, end as u64);
             }
-            Segments::open(&dir.join("segments"), |id| {
-                Ok(ends.get(&id).copied().unwrap_or(0))
-            })?
+            Segments::open(&dir.join("segments"), &ends)?
         };
         let version: u64 = conn
             .query_row("SELECT COALESCE(MAX(version), 0) FROM versions", [], |r| {
@@ -583,5 +581,36 @@ mod tests {
             "{e}"
         );
         assert_eq!(std::fs::metadata(&seg).unwrap().len(), len - 4);
+    }
+
+    #[test]
+    fn a_missing_segment_that_rows_point_into_is_refused_by_name_and_nothing_is_created() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let a = episode("a");
+        {
+            let mut s = Store::open(dir.path()).unwrap().store;
+            s.ingest(&[(&a, content_hash(&a))], 1).unwrap();
+        }
+        let segments = dir.path().join("segments");
+        let seg = segments.join("000001.vec");
+        let len = std::fs::metadata(&seg).unwrap().len();
+        std::fs::remove_file(&seg).unwrap();
+        let e = Store::open(dir.path()).err().expect("refused").to_string();
+        assert_eq!(
+            e,
+            format!(
+                "store is corrupt: segment {} is missing but rows point up to byte {len} of it",
+                seg.display()
+            )
+        );
+        assert!(!seg.exists(), "the refusal must not create the segment");
+        // The whole directory gone: refused the same way, and not made again.
+        std::fs::remove_dir(&segments).unwrap();
+        let e = Store::open(dir.path()).err().expect("refused").to_string();
+        assert!(e.contains("000001.vec is missing"), "{e}");
+        assert!(
+            !segments.exists(),
+            "the refusal must not create the directory"
+        );
     }
 }

@@ -42,26 +42,51 @@ fn io_err(path: &Path, what: &str, e: std::io::Error) -> StoreError {
 }
 
 impl Segments {
-    /// Opens the directory. `referenced_end(id)` gives the end of the last vectors any row of
-    /// segment `id` points at (0 when none); bytes past it are orphans of a crash between the
-    /// vector fsync and the row commit, and are cut off. Returns the trimmed byte count too.
+    /// Opens the directory. `referenced_ends[id]` is the end of the last vectors any row of
+    /// segment `id` points at (segments no row points at may be left out); bytes past it are
+    /// orphans of a crash between the vector fsync and the row commit, and are cut off.
+    /// Returns the trimmed byte count too. A segment that rows point into but that is missing
+    /// or shorter than they say is refused by name before anything is created or trimmed.
     pub fn open(
         dir: &Path,
-        referenced_end: impl Fn(u32) -> Result<u64, StoreError>,
+        referenced_ends: &HashMap<u32, u64>,
     ) -> Result<(Segments, u64), StoreError> {
-        std::fs::create_dir_all(dir).map_err(|e| io_err(dir, "creating", e))?;
         let mut ids: Vec<u32> = Vec::new();
-        for entry in std::fs::read_dir(dir).map_err(|e| io_err(dir, "listing", e))? {
-            let entry = entry.map_err(|e| io_err(dir, "listing", e))?;
-            let name = entry.file_name();
-            let name = name.to_string_lossy();
-            if let Some(id) = name
-                .strip_suffix(".vec")
-                .and_then(|s| s.parse::<u32>().ok())
-            {
-                ids.push(id);
+        match std::fs::read_dir(dir) {
+            Ok(entries) => {
+                for entry in entries {
+                    let entry = entry.map_err(|e| io_err(dir, "listing", e))?;
+                    let name = entry.file_name();
+                    let name = name.to_string_lossy();
+                    if let Some(id) = name
+                        .strip_suffix(".vec")
+                        .and_then(|s| s.parse::<u32>().ok())
+                    {
+                        ids.push(id);
+                    }
+                }
             }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(io_err(dir, "listing", e)),
         }
+        let mut missing: Vec<(u32, u64)> = referenced_ends
+            .iter()
+            .filter(|&(id, &end)| end > 0 && !ids.contains(id))
+            .map(|(&id, &end)| (id, end))
+            .collect();
+        missing.sort_unstable();
+        if let Some(&(id, end)) = missing.first() {
+            return Err(StoreError::Corrupt(format!(
+                "segment {} is missing but rows point up to byte {end} of it{}",
+                seg_path(dir, id).display(),
+                if missing.len() > 1 {
+                    format!(" ({} segments are missing in all)", missing.len())
+                } else {
+                    String::new()
+                }
+            )));
+        }
+        std::fs::create_dir_all(dir).map_err(|e| io_err(dir, "creating", e))?;
         ids.sort_unstable();
         let mut trimmed = 0u64;
         for &id in &ids {
@@ -69,7 +94,7 @@ impl Segments {
             let len = std::fs::metadata(&path)
                 .map_err(|e| io_err(&path, "reading", e))?
                 .len();
-            let end = referenced_end(id)?;
+            let end = referenced_ends.get(&id).copied().unwrap_or(0);
             if end > len {
                 return Err(StoreError::Corrupt(format!(
                     "segment {} is {len} bytes but rows point up to byte {end}",
@@ -201,7 +226,7 @@ mod tests {
     fn reads_give_back_what_appends_wrote_and_name_a_short_segment() {
         let dir = tempfile::tempdir().expect("tempdir");
         let seg = dir.path().join("segments");
-        let (mut s, trimmed) = Segments::open(&seg, |_| Ok(0)).expect("open");
+        let (mut s, trimmed) = Segments::open(&seg, &HashMap::new()).expect("open");
         assert_eq!(trimmed, 0);
         let a = s.append(&[1, 2, 3, 4]).expect("append");
         let b = s.append(&[5, 6]).expect("append");
