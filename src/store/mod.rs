@@ -554,8 +554,8 @@ mod tests {
         std::fs::remove_dir_all(&dir).ok();
     }
 
-    #[test]
-    fn a_segment_shorter_than_its_rows_is_refused_by_name_and_left_as_it_is() {
+    /// A store holding one episode, closed, its only segment's path and length.
+    fn one_episode_store() -> (tempfile::TempDir, PathBuf, u64) {
         let dir = tempfile::tempdir().expect("tempdir");
         let a = episode("a");
         {
@@ -564,6 +564,12 @@ mod tests {
         }
         let seg = dir.path().join("segments/000001.vec");
         let len = std::fs::metadata(&seg).unwrap().len();
+        (dir, seg, len)
+    }
+
+    #[test]
+    fn a_segment_shorter_than_its_rows_is_refused_by_name_and_left_as_it_is() {
+        let (dir, seg, len) = one_episode_store();
         std::fs::OpenOptions::new()
             .write(true)
             .open(&seg)
@@ -585,15 +591,8 @@ mod tests {
 
     #[test]
     fn a_missing_segment_that_rows_point_into_is_refused_by_name_and_nothing_is_created() {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let a = episode("a");
-        {
-            let mut s = Store::open(dir.path()).unwrap().store;
-            s.ingest(&[(&a, content_hash(&a))], 1).unwrap();
-        }
+        let (dir, seg, len) = one_episode_store();
         let segments = dir.path().join("segments");
-        let seg = segments.join("000001.vec");
-        let len = std::fs::metadata(&seg).unwrap().len();
         std::fs::remove_file(&seg).unwrap();
         let e = Store::open(dir.path()).err().expect("refused").to_string();
         assert_eq!(
