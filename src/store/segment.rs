@@ -86,9 +86,9 @@ impl Segments {
                 }
             )));
         }
-        std::fs::create_dir_all(dir).map_err(|e| io_err(dir, "creating", e))?;
         ids.sort_unstable();
-        let mut trimmed = 0u64;
+        // Every segment is checked before any is trimmed or created.
+        let mut lens = Vec::with_capacity(ids.len());
         for &id in &ids {
             let path = seg_path(dir, id);
             let len = std::fs::metadata(&path)
@@ -101,6 +101,11 @@ impl Segments {
                     path.display()
                 )));
             }
+            lens.push((path, len, end));
+        }
+        std::fs::create_dir_all(dir).map_err(|e| io_err(dir, "creating", e))?;
+        let mut trimmed = 0u64;
+        for (path, len, end) in lens {
             if len > end {
                 let f = OpenOptions::new()
                     .write(true)
@@ -245,5 +250,68 @@ mod tests {
         let e = files.read(a.segment + 1, 0, &mut out).expect_err("missing");
         assert_eq!(e.kind(), std::io::ErrorKind::NotFound);
         assert!(files.path(7).ends_with("000007.vec"));
+    }
+
+    /// Segments written straight to a fresh directory: `(id, length)`.
+    fn segment_dir(files: &[(u32, usize)]) -> (tempfile::TempDir, PathBuf) {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let seg = dir.path().join("segments");
+        std::fs::create_dir(&seg).expect("mkdir");
+        for &(id, len) in files {
+            std::fs::write(seg_path(&seg, id), vec![7u8; len]).expect("write");
+        }
+        (dir, seg)
+    }
+
+    /// Each segment's length, `None` where there is no file.
+    fn lens(seg: &Path, ids: &[u32]) -> Vec<Option<u64>> {
+        ids.iter()
+            .map(|&id| std::fs::metadata(seg_path(seg, id)).ok().map(|m| m.len()))
+            .collect()
+    }
+
+    #[test]
+    fn every_segment_is_checked_before_any_is_trimmed() {
+        // Segment 1 has orphan bytes past its rows; segment 2 is shorter than its rows.
+        let (_dir, seg) = segment_dir(&[(1, 10), (2, 4)]);
+        let ends = HashMap::from([(1, 6), (2, 8)]);
+        let e = Segments::open(&seg, &ends)
+            .err()
+            .expect("refused")
+            .to_string();
+        assert!(
+            e.contains("000002.vec is 4 bytes but rows point up to byte 8"),
+            "{e}"
+        );
+        assert_eq!(lens(&seg, &[1, 2]), [Some(10), Some(4)], "nothing trimmed");
+        // Whole, the orphans are trimmed and appends go to the last segment.
+        let ends = HashMap::from([(1, 6), (2, 4)]);
+        let (mut s, trimmed) = Segments::open(&seg, &ends).expect("open");
+        assert_eq!(trimmed, 4);
+        assert_eq!(lens(&seg, &[1, 2]), [Some(6), Some(4)]);
+        let at = s.append(&[1]).expect("append");
+        assert_eq!((at.segment, at.offset), (2, 4));
+    }
+
+    #[test]
+    fn missing_segments_are_refused_by_name_and_counted() {
+        let (_dir, seg) = segment_dir(&[(1, 10)]);
+        let ends = HashMap::from([(1, 6), (3, 8), (2, 5), (4, 0)]);
+        let e = Segments::open(&seg, &ends)
+            .err()
+            .expect("refused")
+            .to_string();
+        assert!(
+            e.ends_with(&format!(
+                "segment {} is missing but rows point up to byte 5 of it (2 segments are missing in all)",
+                seg_path(&seg, 2).display()
+            )),
+            "{e}"
+        );
+        assert_eq!(
+            lens(&seg, &[1, 2, 3, 4]),
+            [Some(10), None, None, None],
+            "nothing trimmed or created"
+        );
     }
 }
