@@ -200,3 +200,23 @@ fn a_missing_data_directory_is_refused_and_not_created() {
     );
     assert!(!data.exists(), "the refusal must not create the directory");
 }
+
+/// A store whose only segment file is gone is refused as corrupt (exit 1, not an input
+/// error), naming the missing file, and the file is not created again.
+#[test]
+fn a_store_missing_its_segment_is_refused_naming_the_file() {
+    let tmp = tempdir();
+    let data = tmp.path().join("data");
+    store(&data, &episodes("", 2, 8, 3));
+    let seg = data.join("segments").join("000001.vec");
+    std::fs::remove_file(&seg).expect("remove the segment");
+    let out = audit(&data, &[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(out.stdout.is_empty(), "a refusal prints no report");
+    assert!(
+        err.contains(&format!("segment {} is missing", seg.display())),
+        "stderr does not name the segment: {err}"
+    );
+    assert!(!seg.exists(), "the refusal must not create the segment");
+}
