@@ -489,14 +489,28 @@ fn the_hnsw_state_survives_restarts_and_damaged_files_are_rebuilt() {
     assert_eq!(server.list().len(), want.len());
 }
 
-/// A data directory whose checkpoint the previous format wrote (each frame's kept
-/// representatives as `(sim, slot, k)` lists, before they became rows of frame ids;
-/// tests/data/checkpoint-v1, made by 0d707f1, with a deleted episode) is loaded, not
-/// rebuilt, and serves the labels that build served; the next clean shutdown writes the
-/// current format, which loads to the same labels again.
+/// A data directory whose checkpoint format 1 wrote (each frame's kept representatives as
+/// `(sim, slot, k)` lists, before they became rows of frame ids; tests/data/checkpoint-v1,
+/// made by 0d707f1, with a deleted episode) is loaded, not rebuilt, and serves the labels
+/// that build served; the next clean shutdown writes the current format, which loads to the
+/// same labels again.
 #[test]
 fn a_format_1_checkpoint_is_still_loaded_with_the_labels_it_served() {
-    let fixture = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/checkpoint-v1");
+    an_older_checkpoint_is_loaded_with_the_labels_it_served("checkpoint-v1");
+}
+
+/// The same for format 3 (rows with f32 keys only, before capped rows held 16-bit codes;
+/// tests/data/checkpoint-v3, made by 608290e the same way): its rows keep their f32 keys,
+/// the new episode's get codes, and both serve the same labels after the next restart.
+#[test]
+fn a_format_3_checkpoint_is_still_loaded_with_the_labels_it_served() {
+    an_older_checkpoint_is_loaded_with_the_labels_it_served("checkpoint-v3");
+}
+
+fn an_older_checkpoint_is_loaded_with_the_labels_it_served(name: &str) {
+    let fixture = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data")
+        .join(name);
     let tmp = tempdir();
     copy_dir(&fixture.join("data"), &tmp.path().join("data"));
     let cfg = fixture.join("urvc.toml").to_string_lossy().to_string();
@@ -515,7 +529,7 @@ fn a_format_1_checkpoint_is_still_loaded_with_the_labels_it_served() {
         "{log}"
     );
     assert!(!log.contains("index checkpoint not used"), "{log}");
-    same_labels(&server, &served, "from a format-1 checkpoint");
+    same_labels(&server, &served, &format!("from {name}"));
     // It keeps matching: a new episode is labelled from the loaded lists.
     let all = serve_corpus();
     let (s, v) = server.post_one(&all[30]);
@@ -535,7 +549,7 @@ fn a_format_1_checkpoint_is_still_loaded_with_the_labels_it_served() {
     let manifest =
         std::fs::read_to_string(checkpoint_dir(&tmp.path().join("data")).join("manifest.json"))
             .expect("manifest");
-    assert!(manifest.contains("\"format\": 3"), "{manifest}");
+    assert!(manifest.contains("\"format\": 4"), "{manifest}");
     std::fs::remove_file(tmp.path().join("data/labels-at-shutdown.json")).expect("saved labels");
     let mark = server_log_len(tmp.path());
     let server = Server::start(tmp.path(), &env, &args);
@@ -543,7 +557,7 @@ fn a_format_1_checkpoint_is_still_loaded_with_the_labels_it_served() {
     same_labels(
         &server,
         &after,
-        "from the format-3 checkpoint written after it",
+        &format!("from the format-4 checkpoint written after {name}"),
     );
 }
 

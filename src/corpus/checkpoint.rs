@@ -36,7 +36,7 @@ use std::sync::Arc;
 use bincode::Options;
 use serde::{Deserialize, Serialize};
 
-use super::kept::{FrameId, KeptLists, Rows};
+use super::kept::{FrameId, KeptLists, Rows, RowsF32};
 use super::{episode_of, CorpusOptions, EngineMode, Member, TaskState, Writer};
 use crate::correct::matches::Slot;
 use crate::index::persist::{file_sum, io_err, write_atomically, FileSum, IndexFile, PersistError};
@@ -48,10 +48,11 @@ use crate::store::StoredEpisode;
 pub(super) const DIR: &str = "index";
 const CURRENT: &str = "CURRENT";
 const MANIFEST: &str = "manifest.json";
-/// 3: each slot's kept lists as [`Rows`] (f32 keys and frame ids); 1 (still read): a list
-/// of `(sim, slot, k)` entries per frame. (2, rows of f64 similarities, was written only by
-/// a development build; it is not read.)
-const FORMAT: u32 = 3;
+/// 4: each slot's kept lists as [`Rows`] (f32 keys, or 16-bit codes in capped rows, and
+/// frame ids); 3 (still read): rows with f32 keys only; 1 (still read): a list of `(sim,
+/// slot, k)` entries per frame. (2, rows of f64 similarities, was written only by a
+/// development build; it is not read.)
+const FORMAT: u32 = 4;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct EngineKey {
@@ -93,6 +94,24 @@ pub(super) struct TaskFile {
     seqs: Vec<Option<u64>>,
     kept: Vec<Rows>,
     index: Option<IndexFile>,
+}
+
+/// A task's state as format 3 wrote it.
+#[derive(Deserialize)]
+struct TaskFileV3 {
+    seqs: Vec<Option<u64>>,
+    kept: Vec<RowsF32>,
+    index: Option<IndexFile>,
+}
+
+impl From<TaskFileV3> for TaskFile {
+    fn from(f: TaskFileV3) -> TaskFile {
+        TaskFile {
+            seqs: f.seqs,
+            kept: f.kept.into_iter().map(Rows::from).collect(),
+            index: f.index,
+        }
+    }
 }
 
 /// A task's state as format 1 wrote it.
@@ -343,7 +362,7 @@ fn check(
     let dir = root.join(name);
     let text = std::fs::read(dir.join(MANIFEST)).map_err(|e| format!("{MANIFEST}: {e}"))?;
     let m: Manifest = serde_json::from_slice(&text).map_err(|e| format!("{MANIFEST}: {e}"))?;
-    if m.format != FORMAT && m.format != 1 {
+    if ![FORMAT, 3, 1].contains(&m.format) {
         return Err(format!("format {} (this build writes {FORMAT})", m.format));
     }
     if m.params != opts.params || m.engine != *key {
@@ -379,6 +398,12 @@ fn check(
                 .deserialize_from(read)
                 .map_err(|e| format!("{}: {e}", t.file.name))?;
             old.into_current().map_err(|e| format!("{}: {e}", t.task))?
+        } else if m.format == 3 {
+            let old: TaskFileV3 = codec()
+                .with_limit(len)
+                .deserialize_from(read)
+                .map_err(|e| format!("{}: {e}", t.file.name))?;
+            old.into()
         } else {
             codec()
                 .with_limit(len)
@@ -588,6 +613,68 @@ mod tests {
                 v1(vec![vec![vec![bad]], vec![], vec![vec![], vec![], vec![]]]).into_current();
             assert!(err.is_err_and(|e| e.contains("unknown frame")), "{bad:?}");
         }
+    }
+
+    #[test]
+    fn format_3_rows_are_read_with_their_f32_keys() {
+        // Format 3's encoding of one slot of two frames, written field by field as its
+        // `Rows` derived it: stride 2; lengths; f32 keys; id words (frame 0's second entry
+        // flagged exact: 0.5 is an f32, 0.9 is not); the exact bests.
+        #[derive(Serialize)]
+        struct OldRows(usize, Vec<u32>, Vec<f32>, Vec<u32>, Vec<f64>);
+        #[derive(Serialize)]
+        struct Old {
+            seqs: Vec<Option<u64>>,
+            kept: Vec<OldRows>,
+            index: Option<IndexFile>,
+        }
+        let exact = 1u32 << 31;
+        let bytes = codec()
+            .serialize(&Old {
+                seqs: vec![Some(3), Some(4)],
+                kept: vec![
+                    OldRows(
+                        2,
+                        vec![2, 0],
+                        vec![0.9f64 as f32, 0.5, 0.0, 0.0],
+                        vec![2, 3 | exact, 0, 0],
+                        vec![0.9, f64::NEG_INFINITY],
+                    ),
+                    OldRows(
+                        2,
+                        vec![0, 0],
+                        vec![0.0; 4],
+                        vec![0; 4],
+                        vec![f64::NEG_INFINITY; 2],
+                    ),
+                ],
+                index: None,
+            })
+            .expect("encodes");
+        let old: TaskFileV3 = codec().deserialize(&bytes).expect("format 3 reads");
+        let file = TaskFile::from(old);
+        KeptLists::check(&file.kept).expect("consistent");
+        let r = &file.kept[0];
+        assert_eq!(r.ids(0).collect::<Vec<_>>(), vec![2, 3]);
+        assert_eq!(r.best(0), 0.9);
+        // The flag still says the last key is its similarity: ρ on it needs no recomputation,
+        // and the full list's floor is that key itself.
+        assert_eq!(r.reach(0, 0.5, &mut |_| unreachable!("an exact key")), 2);
+        assert_eq!(r.floor(0, 2), 0.5);
+        assert_eq!(file.kept[1].ids(0).count(), 0);
+        // Written again, it is format 4 and reads back the same.
+        let again: TaskFile = codec()
+            .deserialize(
+                &codec()
+                    .serialize(&TaskFileRef {
+                        seqs: file.seqs.clone(),
+                        kept: &file.kept,
+                        index: None,
+                    })
+                    .expect("encodes"),
+            )
+            .expect("reads");
+        assert_eq!(again.kept[0].ids(0).collect::<Vec<_>>(), vec![2, 3]);
     }
 
     /// Slots 0 and 2 hold `eps` (seqs 10 and 11), slot 1 is deleted with `deleted_frames`

@@ -15,6 +15,14 @@
 //! of the rows as held; [`exact_sim`]). Where the f32 key is the similarity itself (an f32
 //! score the exact engine kept unrounded) a flag in the id says so and nothing is
 //! recomputed. Each frame's best similarity, which the stats read, is held exactly.
+//!
+//! Capped rows (the hnsw engine's) key a representative by a 16-bit [`code`] of its
+//! similarity instead, 6 bytes an entry: at 10^4 episodes the f32 keys were 0.04× of the
+//! raw f16 vectors more. The same argument holds for any monotone key, so this rounding
+//! changes no label either; it only makes ties, and so recomputations, likelier (a code's
+//! step is 2⁻¹⁵ of similarity). It needs every kept similarity to be recomputable, which
+//! capped rows' are: a cap makes the pairs score every representative with `dot_f64`
+//! (`MatchParams::exact_scores`), never keep an f32 score.
 
 use serde::{Deserialize, Serialize};
 use std::cmp::Ordering;
@@ -66,6 +74,165 @@ fn entry(sim: f64, id: FrameId) -> (f32, u32) {
     (key, if exact { id | EXACT } else { id })
 }
 
+/// The 16-bit key of a similarity in capped rows: `⌊(sim + 1)·2¹⁵⌋`, held to `0..=65535`
+/// (NaN to 0). Monotone: a larger similarity never gets a smaller code (the sum, the exact
+/// product by a power of two and the floor each preserve order), so codes that differ order
+/// their similarities. Unit rows' similarities lie in `[-1, 1]`: the codes' step is 2⁻¹⁵
+/// there, and everything from `1 - 2⁻¹⁵` up shares the top code.
+pub(crate) fn code(sim: f64) -> u16 {
+    let x = ((sim + 1.0) * 32768.0).floor();
+    if x >= 65535.0 {
+        u16::MAX
+    } else if x > 0.0 {
+        x as u16
+    } else {
+        0
+    }
+}
+
+/// A lower bound on every similarity whose [`code`] is `q` (`-inf` for 0, which holds all
+/// below). For `q ≥ 1`, `code(s) = q` means the rounded `s + 1` is at least `q·2⁻¹⁵`, so `s`
+/// is at least that minus 1 minus the sum's rounding (≤ 2⁻⁵²); `q·2⁻¹⁵ − 1` is exact in f64
+/// and 10⁻¹² is far more than that rounding.
+fn code_floor(q: u16) -> f64 {
+    if q == 0 {
+        f64::NEG_INFINITY
+    } else {
+        f64::from(q) / 32768.0 - 1.0 - 1e-12
+    }
+}
+
+/// The rows' keys, cell by cell.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+enum Keys {
+    /// The similarity rounded to f32, its exactness flagged in the id word ([`EXACT`]).
+    F32(Vec<f32>),
+    /// [`code`] of the similarity (capped rows; the flag is never set).
+    Codes(Vec<u16>),
+}
+
+impl Default for Keys {
+    fn default() -> Self {
+        Keys::F32(Vec::new())
+    }
+}
+
+impl Keys {
+    fn len(&self) -> usize {
+        match self {
+            Keys::F32(k) => k.len(),
+            Keys::Codes(k) => k.len(),
+        }
+    }
+
+    /// `n` zero keys of the same kind.
+    fn zeros(&self, n: usize) -> Keys {
+        match self {
+            Keys::F32(_) => Keys::F32(vec![0.0; n]),
+            Keys::Codes(_) => Keys::Codes(vec![0; n]),
+        }
+    }
+
+    /// How many of cells `range` (a sorted row) hold keys above `sim`'s: by `total_cmp` on
+    /// f32 keys when `total`, else by `partial_cmp` (which ties -0 and +0).
+    fn above(&self, range: std::ops::Range<usize>, sim: f64, total: bool) -> usize {
+        match self {
+            Keys::F32(k) => {
+                let key = sim as f32;
+                k[range].partition_point(|x| {
+                    if total {
+                        x.total_cmp(&key) == Ordering::Greater
+                    } else {
+                        x.partial_cmp(&key) == Some(Ordering::Greater)
+                    }
+                })
+            }
+            Keys::Codes(k) => {
+                let c = code(sim);
+                k[range].partition_point(|&x| x > c)
+            }
+        }
+    }
+
+    /// How cell `at`'s key orders against `sim`'s, as [`Keys::above`] compares them: `None`
+    /// (f32 NaN) or `Equal` where only the exact similarities can say.
+    fn cmp_at(&self, at: usize, sim: f64, total: bool) -> Option<Ordering> {
+        match self {
+            Keys::F32(k) => {
+                let key = sim as f32;
+                if total {
+                    Some(k[at].total_cmp(&key))
+                } else {
+                    k[at].partial_cmp(&key)
+                }
+            }
+            Keys::Codes(k) => Some(k[at].cmp(&code(sim))),
+        }
+    }
+
+    /// Cell `at`'s key for `sim` (and `id`), and the id word to go with it.
+    fn put(&mut self, at: usize, sim: f64, id: FrameId) -> u32 {
+        match self {
+            Keys::F32(k) => {
+                let (key, word) = entry(sim, id);
+                k[at] = key;
+                word
+            }
+            Keys::Codes(k) => {
+                k[at] = code(sim);
+                id
+            }
+        }
+    }
+
+    /// Moves cells `from` one place on (the cell after them is overwritten).
+    fn shift(&mut self, from: std::ops::Range<usize>) {
+        let to = from.start + 1;
+        match self {
+            Keys::F32(k) => k.copy_within(from, to),
+            Keys::Codes(k) => k.copy_within(from, to),
+        }
+    }
+
+    /// Copies cell `from` to cell `to`.
+    fn copy_cell(&mut self, from: usize, to: usize) {
+        match self {
+            Keys::F32(k) => k[to] = k[from],
+            Keys::Codes(k) => k[to] = k[from],
+        }
+    }
+
+    /// Copies `self`'s cells `from` into `out`'s from `to` on (keys of one kind).
+    fn copy_into(&self, from: std::ops::Range<usize>, out: &mut Keys, to: usize) {
+        let n = from.len();
+        match (self, out) {
+            (Keys::F32(a), Keys::F32(b)) => b[to..to + n].copy_from_slice(&a[from]),
+            (Keys::Codes(a), Keys::Codes(b)) => b[to..to + n].copy_from_slice(&a[from]),
+            _ => debug_assert!(false, "keys of two kinds"),
+        }
+    }
+
+    /// A lower bound on cell `at`'s similarity, given its id word.
+    fn floor(&self, at: usize, word: u32) -> f64 {
+        match self {
+            Keys::F32(k) => f64::from(if word & EXACT != 0 {
+                k[at]
+            } else {
+                k[at].next_down()
+            }),
+            Keys::Codes(k) => code_floor(k[at]),
+        }
+    }
+
+    /// Cell `at`'s similarity, where its key is it (an f32 key flagged exact).
+    fn exact(&self, at: usize, word: u32) -> Option<f64> {
+        match self {
+            Keys::F32(k) if word & EXACT != 0 => Some(f64::from(k[at])),
+            _ => None,
+        }
+    }
+}
+
 /// The kept lists of one episode's frames: row `k` holds frame `k`'s representatives,
 /// sorted by similarity descending, ties by ingest order (smaller id first).
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -74,21 +241,44 @@ pub(crate) struct Rows {
     stride: usize,
     /// Entries per row.
     len: Vec<u32>,
-    /// `key[k * stride + i]`: the similarity of frame `k`'s `i`-th representative, as f32.
-    key: Vec<f32>,
+    /// `keys[k * stride + i]`: the key of frame `k`'s `i`-th representative's similarity.
+    keys: Keys,
     /// `id[k * stride + i]`: where that representative is, and [`EXACT`].
     id: Vec<u32>,
     /// Per frame: the exact similarity of its first representative (`-inf`: none).
     best: Vec<f64>,
 }
 
+/// [`Rows`] as checkpoint format 3 wrote them: f32 keys only.
+#[derive(Debug, Deserialize)]
+pub(crate) struct RowsF32 {
+    stride: usize,
+    len: Vec<u32>,
+    key: Vec<f32>,
+    id: Vec<u32>,
+    best: Vec<f64>,
+}
+
+impl From<RowsF32> for Rows {
+    /// The same rows, f32 keys kept (they cannot become codes without every similarity).
+    fn from(r: RowsF32) -> Rows {
+        Rows {
+            stride: r.stride,
+            len: r.len,
+            keys: Keys::F32(r.key),
+            id: r.id,
+            best: r.best,
+        }
+    }
+}
+
 impl Rows {
-    /// `n` empty rows of room `stride`.
-    pub(crate) fn empty(n: usize, stride: usize) -> Self {
+    /// `n` empty rows of room `stride`, keyed like `like`.
+    fn empty(n: usize, stride: usize, like: &Keys) -> Self {
         Rows {
             stride,
             len: vec![0; n],
-            key: vec![0.0; n * stride],
+            keys: like.zeros(n * stride),
             id: vec![0; n * stride],
             best: vec![f64::NEG_INFINITY; n],
         }
@@ -96,7 +286,8 @@ impl Rows {
 
     /// Rows from one list per frame of exact similarities, each in ingest order of its
     /// representatives' episodes: sorted stably by similarity (so ties keep that order) and,
-    /// with a cap, cut to it. Capped rows get room for exactly the cap.
+    /// with a cap, cut to it. Capped rows get room for exactly the cap, and 16-bit keys
+    /// ([`code`]): their similarities must be ones [`exact_sim`] recomputes (module docs).
     pub(crate) fn from_lists(mut lists: Vec<Vec<(f64, FrameId)>>, cap: Option<usize>) -> Self {
         for l in &mut lists {
             l.sort_by(|x, y| y.0.total_cmp(&x.0));
@@ -105,11 +296,15 @@ impl Rows {
             }
         }
         let stride = cap.unwrap_or_else(|| lists.iter().map(Vec::len).max().unwrap_or(0));
-        let mut rows = Rows::empty(lists.len(), stride);
+        let like = match cap {
+            Some(_) => Keys::Codes(Vec::new()),
+            None => Keys::F32(Vec::new()),
+        };
+        let mut rows = Rows::empty(lists.len(), stride, &like);
         for (k, l) in lists.iter().enumerate() {
             let s = k * stride;
             for (i, &(sim, id)) in l.iter().enumerate() {
-                (rows.key[s + i], rows.id[s + i]) = entry(sim, id);
+                rows.id[s + i] = rows.keys.put(s + i, sim, id);
             }
             rows.len[k] = l.len() as u32;
             rows.best[k] = l.first().map_or(f64::NEG_INFINITY, |e| e.0);
@@ -157,40 +352,31 @@ impl Rows {
     /// from `exact` (given the entry's id).
     fn exact_at(&self, at: usize, exact: &mut dyn FnMut(FrameId) -> f64) -> f64 {
         let w = self.id[at];
-        if w & EXACT != 0 {
-            f64::from(self.key[at])
-        } else {
-            exact(w & !EXACT)
-        }
+        self.keys.exact(at, w).unwrap_or_else(|| exact(w & !EXACT))
     }
 
     /// How many of frame `k`'s representatives reach `rho` (a prefix, the row being
     /// sorted). `exact` gives the exact similarity of frame `k` and an id.
     pub(crate) fn reach(&self, k: usize, rho: f64, exact: &mut dyn FnMut(FrameId) -> f64) -> usize {
         let (s, l) = (k * self.stride, self.len[k] as usize);
-        let keys = &self.key[s..s + l];
-        let r = rho as f32;
-        let lo = keys.partition_point(|x| x.partial_cmp(&r) == Some(Ordering::Greater));
-        let mut at = lo;
-        while at < l && keys[at] == r && self.exact_at(s + at, exact) >= rho {
+        let mut at = self.keys.above(s..s + l, rho, false);
+        while at < l
+            && self.keys.cmp_at(s + at, rho, false) == Some(Ordering::Equal)
+            && self.exact_at(s + at, exact) >= rho
+        {
             at += 1;
         }
         at
     }
 
     /// A lower bound on the similarity a new representative must beat to enter frame `k`'s
-    /// list once it holds `cap` entries (`-inf` while it holds fewer): the last key, or the
-    /// f32 below it where the key is rounded.
+    /// list once it holds `cap` entries (`-inf` while it holds fewer): the last key, the f32
+    /// below it where the key is rounded, or the least similarity of the last code.
     pub(crate) fn floor(&self, k: usize, cap: usize) -> f64 {
         let l = self.len[k] as usize;
         if l >= cap && l > 0 {
             let at = k * self.stride + l - 1;
-            let key = self.key[at];
-            f64::from(if self.id[at] & EXACT != 0 {
-                key
-            } else {
-                key.next_down()
-            })
+            self.keys.floor(at, self.id[at])
         } else {
             f64::NEG_INFINITY
         }
@@ -210,12 +396,11 @@ impl Rows {
         cap: Option<usize>,
         exact: &mut dyn FnMut(FrameId) -> f64,
     ) -> bool {
-        let (key, word) = entry(sim, id);
         let l = self.len[k] as usize;
         let s = k * self.stride;
         if cap.is_some_and(|c| l >= c && l > 0) {
             let last = s + l - 1;
-            let full_of_better = match self.key[last].partial_cmp(&key) {
+            let full_of_better = match self.keys.cmp_at(last, sim, false) {
                 Some(Ordering::Greater) => true,
                 Some(Ordering::Less) => false,
                 _ => self.exact_at(last, exact) >= sim,
@@ -224,10 +409,9 @@ impl Rows {
                 return false;
             }
         }
-        let keys = &self.key[s..s + l];
-        let mut at = keys.partition_point(|x| x.total_cmp(&key) == Ordering::Greater);
+        let mut at = self.keys.above(s..s + l, sim, true);
         while at < l
-            && self.key[s + at].total_cmp(&key) == Ordering::Equal
+            && self.keys.cmp_at(s + at, sim, true) == Some(Ordering::Equal)
             && self.exact_at(s + at, exact).total_cmp(&sim) != Ordering::Less
         {
             at += 1;
@@ -242,10 +426,9 @@ impl Rows {
         }
         let s = k * self.stride;
         // Entries from `at` move one place on; the last falls off a full capped list.
-        self.key.copy_within(s + at..s + new_len - 1, s + at + 1);
+        self.keys.shift(s + at..s + new_len - 1);
         self.id.copy_within(s + at..s + new_len - 1, s + at + 1);
-        self.key[s + at] = key;
-        self.id[s + at] = word;
+        self.id[s + at] = self.keys.put(s + at, sim, id);
         self.len[k] = new_len as u32;
         if at == 0 {
             self.best[k] = sim;
@@ -255,10 +438,11 @@ impl Rows {
 
     /// Lays the rows out again with room `stride` (at least their longest row).
     fn restride(&mut self, stride: usize) {
-        let mut out = Rows::empty(self.frames(), stride);
+        let mut out = Rows::empty(self.frames(), stride, &self.keys);
         for k in 0..self.frames() {
             let (from, l) = (k * self.stride, self.len[k] as usize);
-            out.key[k * stride..k * stride + l].copy_from_slice(&self.key[from..from + l]);
+            self.keys
+                .copy_into(from..from + l, &mut out.keys, k * stride);
             out.id[k * stride..k * stride + l].copy_from_slice(&self.id[from..from + l]);
             out.len[k] = self.len[k];
         }
@@ -299,7 +483,7 @@ impl Rows {
                 }
                 let id = if id >= hi { id - shift } else { id };
                 self.id[s + w] = id | (word & EXACT);
-                self.key[s + w] = self.key[s + r];
+                self.keys.copy_cell(s + r, s + w);
                 w += 1;
             }
             if w != l {
@@ -318,7 +502,7 @@ impl Rows {
     /// Whether the layout is consistent (for rows read back from a checkpoint).
     fn well_formed(&self) -> bool {
         let cells = self.frames().checked_mul(self.stride);
-        cells == Some(self.key.len())
+        cells == Some(self.keys.len())
             && cells == Some(self.id.len())
             && self.best.len() == self.frames()
             && self.len.iter().all(|&l| l as usize <= self.stride)
@@ -648,7 +832,9 @@ mod tests {
             asked.push(id);
             sims[&(0, id)]
         };
-        let mut r = Rows::from_lists(vec![vec![(lo, 1)]], Some(2));
+        // Uncapped rows keep f32 keys (capped ones codes: the next test).
+        let mut r = Rows::from_lists(vec![vec![(lo, 1)]], None);
+        assert!(matches!(r.keys, Keys::F32(_)));
         assert!(r.insert(0, hi, 2, Some(2), &mut exact));
         assert_eq!(r.ids(0).collect::<Vec<_>>(), vec![2, 1]);
         assert_eq!(asked, vec![1], "the tie is resolved by the exact score");
@@ -659,6 +845,76 @@ mod tests {
         // The floor of the full list is below its last similarity.
         assert!(r.floor(0, 2) <= lo);
         assert_eq!(r.floor(0, 3), f64::NEG_INFINITY);
+    }
+
+    #[test]
+    fn codes_are_monotone_and_their_floors_are_below_every_similarity_of_the_code() {
+        assert_eq!((code(-1.0), code(0.0), code(1.0)), (0, 32768, u16::MAX));
+        assert_eq!((code(-3.0), code(f64::NAN), code(7.0)), (0, 0, u16::MAX));
+        assert_eq!(code(-0.0), code(0.0));
+        let mut next = crate::testutil::uniform_f32(11);
+        let mut sims: Vec<f64> = (0..20_000)
+            .map(|_| f64::from(next()) * 2.2 - 1.1)
+            .chain(close_values())
+            .collect();
+        // Similarities on and just around codes' edges.
+        for q in [1u16, 2, 29_491, 62_259, 65_534, 65_535] {
+            let edge = f64::from(q) / 32768.0 - 1.0;
+            sims.extend([edge, edge.next_up(), edge.next_down()]);
+        }
+        sims.sort_by(f64::total_cmp);
+        for w in sims.windows(2) {
+            assert!(code(w[0]) <= code(w[1]), "{} {}", w[0], w[1]);
+        }
+        for &s in &sims {
+            assert!(code_floor(code(s)) <= s, "{s}");
+            // and the floor is within a step of the similarity below the top code
+            if code(s) < u16::MAX && code(s) > 0 {
+                assert!(s - code_floor(code(s)) <= 1.0 / 32768.0 + 1e-11, "{s}");
+            }
+        }
+    }
+
+    #[test]
+    fn capped_rows_keep_codes_and_order_ties_by_the_exact_similarity() {
+        // Two similarities one code apart and two within a code.
+        let (a, b) = (0.95, 0.95 + 1e-9);
+        assert_eq!(code(a), code(b));
+        let c = 0.95 + 1.0 / 32768.0;
+        assert!(code(c) > code(b));
+        let sims: HashMap<FrameId, f64> = [(1, a), (2, b), (3, c)].into_iter().collect();
+        let asked = std::cell::RefCell::new(Vec::new());
+        let mut exact = |id| {
+            asked.borrow_mut().push(id);
+            sims[&id]
+        };
+        let mut r = Rows::from_lists(vec![vec![(a, 1)]], Some(2));
+        assert!(matches!(r.keys, Keys::Codes(_)));
+        assert_eq!(r.id[0] & EXACT, 0, "codes are never exact");
+        assert!(r.insert(0, b, 2, Some(2), &mut exact));
+        assert_eq!(r.ids(0).collect::<Vec<_>>(), vec![2, 1]);
+        assert_eq!(
+            *asked.borrow(),
+            vec![1],
+            "the tie is resolved by the exact score"
+        );
+        assert!(r.insert(0, c, 3, Some(2), &mut exact));
+        assert_eq!(r.ids(0).collect::<Vec<_>>(), vec![3, 2]);
+        assert_eq!(
+            *asked.borrow(),
+            vec![1],
+            "a code above the others needs no exact score"
+        );
+        assert_eq!(r.best(0), c);
+        assert!(r.floor(0, 2) <= b && b - r.floor(0, 2) < 1.0 / 32768.0);
+        // ρ inside the shared code: only the exact scores tell.
+        assert_eq!(r.reach(0, 0.95 + 5e-10, &mut |id| sims[&id]), 2);
+        assert_eq!(r.reach(0, b.next_up(), &mut |id| sims[&id]), 1);
+        // A checkpoint of them reads back as codes.
+        let bytes = bincode::serialize(&r).expect("encodes");
+        let back: Rows = bincode::deserialize(&bytes).expect("reads");
+        assert!(matches!(back.keys, Keys::Codes(_)) && back.well_formed());
+        assert_eq!(back.ids(0).collect::<Vec<_>>(), vec![3, 2]);
     }
 
     #[test]
@@ -760,7 +1016,7 @@ mod tests {
         own[1] = Rows::from_lists(vec![vec![(0.9, 2)]], Some(2));
         assert!(KeptLists::check(&own).is_err());
         let mut bent = rows;
-        bent[0].key.pop();
+        bent[0].id.pop();
         let err = KeptLists::check(&bent).unwrap_err();
         assert!(err.contains("malformed"), "{err}");
     }
