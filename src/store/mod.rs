@@ -101,6 +101,8 @@ fn connect(dir: &Path) -> Result<Connection, StoreError> {
     Ok(conn)
 }
 
+/// Takes the data directory's `LOCK` (an exclusive `flock`, not waited for), held while the
+/// returned file is open (see [`Store::open`] on children).
 fn lock_dir(dir: &Path) -> Result<File, StoreError> {
     use std::os::fd::AsRawFd;
     let path = dir.join("LOCK");
@@ -265,6 +267,15 @@ pub(crate) fn decode_episode(row: &Row, vectors: &[u8]) -> Result<Episode, &'sta
 impl Store {
     /// Opens the store in `dir` (creating it), trims orphan vectors, and loads every live
     /// episode, verifying each against its content hash.
+    ///
+    /// The store holds the directory's lock, an `flock` on its `LOCK` file, until it is
+    /// dropped; another open meanwhile fails with [`StoreError::Locked`]. An `flock` lasts
+    /// while any descriptor of the file is open, and a child process holds a copy of every
+    /// descriptor from its fork until its exec (std opens files close-on-exec). So in a
+    /// program that spawns children on other threads, a store just dropped can still be
+    /// locked while a spawn is under way, and reopening it at once can fail. `urvc serve`
+    /// spawns none; the tests that do keep spawns and open stores apart with one mutex
+    /// (`tests/audit_cli.rs`).
     pub fn open(dir: &Path) -> Result<Opened, StoreError> {
         Store::open_at(dir, Precision::F32)
     }
