@@ -185,8 +185,11 @@ impl Default for EngineConfig {
     }
 }
 
-/// Bound directions: see `bench/RESULTS.md` (session 9).
-pub const DEFAULT_BOUND_DIM: usize = 64;
+/// Bound directions: see `bench/RESULTS.md` (sessions 9 and 17). 32, not session 9's 64:
+/// on the synthetic corpus a stream took 0.96× the time with 32 (the looser bounds cost
+/// fewer directions in the bounds' GEMM than they add in the kernel) and 64 bytes a frame
+/// less, which took the 10^4-episode peak under 1.5× the raw f16 vectors.
+pub const DEFAULT_BOUND_DIM: usize = 32;
 
 /// Versions between two checkpoints of the hnsw state: at 10^4 episodes a checkpoint
 /// writes a few GB, and a crash then replays at most this many episodes at start.
