@@ -22,7 +22,9 @@
 //! changes no label either; it only makes ties, and so recomputations, likelier (a code's
 //! step is 2⁻¹⁵ of similarity). It needs every kept similarity to be recomputable, which
 //! capped rows' are: a cap makes the pairs score every representative with `dot_f64`
-//! (`MatchParams::exact_scores`), never keep an f32 score.
+//! (`MatchParams::exact_scores`), never keep an f32 score. Rows that were made uncapped and
+//! capped later (at the switch from the exact engine, or read from a format-3 checkpoint)
+//! keep their f32 keys: turning those into codes would need every similarity recomputed.
 
 use serde::{Deserialize, Serialize};
 use std::cmp::Ordering;
