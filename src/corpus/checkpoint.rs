@@ -392,23 +392,24 @@ fn check(
         }
         let f = std::fs::File::open(&path).map_err(|e| format!("{}: {e}", t.file.name))?;
         let read = BufReader::new(f);
-        let file: TaskFile = if m.format == 1 {
-            let old: TaskFileV1 = codec()
-                .with_limit(len)
-                .deserialize_from(read)
-                .map_err(|e| format!("{}: {e}", t.file.name))?;
-            old.into_current().map_err(|e| format!("{}: {e}", t.task))?
-        } else if m.format == 3 {
-            let old: TaskFileV3 = codec()
-                .with_limit(len)
-                .deserialize_from(read)
-                .map_err(|e| format!("{}: {e}", t.file.name))?;
-            old.into()
-        } else {
+        // The state file decoded as the layout its format wrote, at most `len` bytes.
+        fn decode<T: serde::de::DeserializeOwned>(
+            read: impl std::io::Read,
+            len: u64,
+            name: &str,
+        ) -> Result<T, String> {
             codec()
                 .with_limit(len)
                 .deserialize_from(read)
-                .map_err(|e| format!("{}: {e}", t.file.name))?
+                .map_err(|e| format!("{name}: {e}"))
+        }
+        let name = &t.file.name;
+        let file: TaskFile = match m.format {
+            1 => decode::<TaskFileV1>(read, len, name)?
+                .into_current()
+                .map_err(|e| format!("{}: {e}", t.task))?,
+            3 => decode::<TaskFileV3>(read, len, name)?.into(),
+            _ => decode(read, len, name)?,
         };
         covered += check_task(&t.task, &file, &by_seq)?;
         tasks.push((t.task, file));
