@@ -153,7 +153,8 @@ pub struct EngineConfig {
     pub top_m: Option<usize>,
     pub horizon: f64,
     pub positive_frac: f64,
-    /// Worker threads of the similarity products (0: the machine's cores).
+    /// Worker threads of the similarity products and, in the service, the writer's pool (0:
+    /// the machine's cores).
     pub threads: usize,
     /// How embeddings are held in memory: `f32` as given, or `f16` (half the memory; each
     /// episode rounded once where it enters, see [`crate::vectors`]).

@@ -19,7 +19,7 @@
 //! the task-wide positive ranking and the stats.
 
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
-use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicI64, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc, Mutex, OnceLock, RwLock};
 use std::time::Instant;
 
@@ -33,7 +33,7 @@ use crate::correct::advantage::{advantage, positive_labels_near, Bracket};
 use crate::correct::bound::{BoundBasis, BoundRows};
 use crate::correct::exact::{
     match_pair_rows_wanted, nomination_margin, score_deferred, EpisodeView, MatchParams,
-    PairMatches, PairScratch, Wanted, NOT_DEFERRED,
+    PairMatches, PairScratch, Rep, Wanted, NOT_DEFERRED,
 };
 use crate::correct::matches::Slot;
 use crate::correct::metrics::{self, TaskStats};
@@ -422,7 +422,7 @@ pub fn start(
     let from_saved = saved.is_some();
     let ckpt = checkpoint::load(&dir, &opts, version, &opened.episodes);
     let from_checkpoint = ckpt.as_ref().map(|c| c.corpus_version);
-    let mut writer = Writer::new(opened.store, opts, version, Arc::clone(&shared));
+    let mut writer = Writer::new(opened.store, opts, version, Arc::clone(&shared))?;
     let episodes = opened.episodes;
     let rebuild = move |writer: &mut Writer| -> Result<(), CorpusError> {
         let touched: HashSet<String> = episodes.iter().map(|e| e.episode.task.clone()).collect();
@@ -992,11 +992,36 @@ struct Writer {
     scratch: Vec<PairScratch>,
     /// The corpus version of the last index checkpoint written or loaded (0: none).
     checkpointed: u64,
+    /// The threads a write's parallel parts run on (none with one thread). They live as long
+    /// as the writer, so what a thread allocates for itself — the GEMM library's packing
+    /// space, which is twice the L3 size — is allocated once, not on every write.
+    pool: Option<Arc<rayon::ThreadPool>>,
 }
 
 impl Writer {
-    fn new(store: Store, opts: CorpusOptions, version: u64, shared: Arc<Shared>) -> Self {
-        Writer {
+    fn new(
+        store: Store,
+        opts: CorpusOptions,
+        version: u64,
+        shared: Arc<Shared>,
+    ) -> Result<Self, CorpusError> {
+        let pool = if opts.threads > 1 {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(opts.threads)
+                .thread_name(|i| format!("urvc-match-{i}"))
+                .build()
+                .map_err(|e| {
+                    CorpusError::Store(StoreError::Io {
+                        path: "urvc-match".into(),
+                        what: "starting the writer's threads".into(),
+                        source: std::io::Error::other(e),
+                    })
+                })?;
+            Some(Arc::new(pool))
+        } else {
+            None
+        };
+        Ok(Writer {
             store,
             mp: MatchParams::for_params(&opts.params, false),
             opts,
@@ -1008,6 +1033,15 @@ impl Writer {
             shared,
             scratch: Vec::new(),
             checkpointed: 0,
+            pool,
+        })
+    }
+
+    /// Runs `op` on the writer's threads, so that the parallel parts inside it use them.
+    fn on_pool<R: Send>(&mut self, op: impl FnOnce(&mut Self) -> R + Send) -> R {
+        match self.pool.clone() {
+            Some(pool) => pool.install(|| op(self)),
+            None => op(self),
         }
     }
 
@@ -1267,6 +1301,11 @@ impl Writer {
     /// Adds a stored episode as the newest of its task: matches it against every earlier
     /// episode (earlier as `a`), and marks the frames whose matches changed.
     fn add(&mut self, stored: StoredEpisode) {
+        self.on_pool(|w| w.add_here(stored));
+    }
+
+    /// [`Self::add`], on the current thread.
+    fn add_here(&mut self, stored: StoredEpisode) {
         let member = Member::new(stored);
         let (seq, episode, g) = (member.seq, Arc::clone(&member.episode), &member.g);
         let info = Arc::clone(&member.info);
@@ -1301,7 +1340,7 @@ impl Writer {
             .bounds
             .as_ref()
             .map(|tb| tb.basis.rows(EmbRef::F32(&wide), episode.dim));
-        let pairs = {
+        let (pairs, t_against) = {
             let b = EpisodeView {
                 embeddings: EmbRef::F32(&wide),
                 g,
@@ -1338,10 +1377,11 @@ impl Writer {
                 .collect();
             let mut pairs =
                 match_against(&views, b, &self.mp, self.opts.threads, &mut self.scratch);
-            if let (Some(c), Some(s)) = (cap, self.scratch.first_mut()) {
-                score_wanted(&views, b, &mut pairs, c, &self.mp, s);
+            let t_against = t0.elapsed();
+            if let Some(c) = cap {
+                score_wanted(&views, b, &mut pairs, c, &self.mp, self.pool.is_some());
             }
-            pairs
+            (pairs, t_against)
         };
         let t_pairs = t0.elapsed();
         // The new episode's own frames: one representative per earlier episode, gathered in
@@ -1375,42 +1415,23 @@ impl Writer {
             .collect();
         let members = &ts.members;
         let vectors = |s: Slot| vectors_of(members, s);
-        let apply = |part: &mut [(Slot, &mut Rows, &PairMatches)]| {
-            part.iter_mut()
-                .map(|(a, rows, pair)| {
-                    let mut changed = Vec::new();
-                    for (k, rep) in pair.a_in_b.iter().enumerate() {
-                        if let Some(r) = rep {
-                            // Not when it is below every kept one of a full list.
-                            let mut exact = |id| exact_sim(ids, &vectors, (*a, k), id);
-                            if rows.insert(k, r.sim, own_id + r.k, cap, &mut exact) {
-                                changed.push(k as u32);
-                            }
-                        }
-                    }
-                    (*a, changed)
-                })
-                .collect::<Vec<_>>()
-        };
-        let threads = self.opts.threads.clamp(1, work.len().max(1));
-        let changed: Vec<(Slot, Vec<u32>)> = if threads == 1 {
-            apply(&mut work)
-        } else {
-            let per = work.len().div_ceil(threads);
-            std::thread::scope(|sc| {
-                let handles: Vec<_> = work
-                    .chunks_mut(per)
-                    .map(|part| sc.spawn(|| apply(part)))
-                    .collect();
-                let mut out = Vec::new();
-                for h in handles {
-                    match h.join() {
-                        Ok(p) => out.extend(p),
-                        Err(e) => std::panic::resume_unwind(e),
+        let apply = |(a, rows, pair): &mut (Slot, &mut Rows, &PairMatches)| {
+            let mut changed = Vec::new();
+            for (k, rep) in pair.a_in_b.iter().enumerate() {
+                if let Some(r) = rep {
+                    // Not when it is below every kept one of a full list.
+                    let mut exact = |id| exact_sim(ids, &vectors, (*a, k), id);
+                    if rows.insert(k, r.sim, own_id + r.k, cap, &mut exact) {
+                        changed.push(k as u32);
                     }
                 }
-                out
-            })
+            }
+            (*a, changed)
+        };
+        let changed: Vec<(Slot, Vec<u32>)> = if self.pool.is_none() {
+            work.iter_mut().map(apply).collect()
+        } else {
+            work.par_iter_mut().map(apply).collect()
         };
         drop(work);
         for (a, frames) in changed {
@@ -1438,6 +1459,7 @@ impl Writer {
                 pairs = pairs_matched,
                 nominate_ms = t_nominate.as_secs_f64() * 1e3,
                 pairs_ms = (t_pairs - t_nominate).as_secs_f64() * 1e3,
+                wanted_ms = (t_pairs - t_against).as_secs_f64() * 1e3,
                 kept_ms = (t_kept - t_pairs).as_secs_f64() * 1e3,
                 "episode matched"
             );
@@ -1480,6 +1502,11 @@ impl Writer {
 
     /// Relabels the touched tasks' dirty frames, and publishes the current version.
     fn publish(&mut self, touched: &HashSet<String>) -> Result<(), CorpusError> {
+        self.on_pool(|w| w.publish_here(touched))
+    }
+
+    /// [`Self::publish`], on the current thread.
+    fn publish_here(&mut self, touched: &HashSet<String>) -> Result<(), CorpusError> {
         let prev = self.latest();
         let mut tasks = prev.tasks.clone();
         for name in touched {
@@ -1550,7 +1577,7 @@ fn score_wanted(
     pairs: &mut [PairMatches],
     cap: usize,
     mp: &MatchParams,
-    scratch: &mut PairScratch,
+    parallel: bool,
 ) {
     // Exact scores lie within half the margin of f32 ones: a whole margin is safe.
     let margin = f64::from(nomination_margin(b.dim));
@@ -1561,11 +1588,14 @@ fn score_wanted(
             .filter(|&i| i != NOT_DEFERRED)
             .map(|i| (i as usize, p.b_best_band[j]))
     };
-    let mut lows: Vec<f64> = Vec::with_capacity(pairs.len());
-    for j in 0..b.len() {
+    // Frame `j`'s scores: (pair, representative) for each deferred one that can matter.
+    // Frames are independent (each reads and sets only its own entries), so they are
+    // scored on the writer's threads and set afterwards.
+    let pairs_read: &[PairMatches] = pairs;
+    let frame = |(lows, scratch): &mut (Vec<f64>, PairScratch), j: usize| {
         lows.clear();
         lows.extend(
-            pairs
+            pairs_read
                 .iter()
                 .filter_map(|p| match (p.b_in_a[j], deferred(p, j)) {
                     (Some(r), _) => Some(r.sim),
@@ -1581,12 +1611,27 @@ fn score_wanted(
         } else {
             f64::NEG_INFINITY
         };
-        for (p, (a, _, _)) in pairs.iter_mut().zip(views) {
-            if let Some((i, m1)) = deferred(p, j) {
-                if f64::from(m1) + margin >= threshold {
-                    p.b_in_a[j] = score_deferred(*a, b, (i, j), m1, mp, scratch);
-                }
-            }
+        pairs_read
+            .iter()
+            .zip(views)
+            .enumerate()
+            .filter_map(|(at, (p, (a, _, _)))| {
+                let (i, m1) = deferred(p, j)?;
+                (f64::from(m1) + margin >= threshold)
+                    .then(|| (at, score_deferred(*a, b, (i, j), m1, mp, scratch)))
+            })
+            .collect::<Vec<_>>()
+    };
+    let init = || (Vec::with_capacity(pairs_read.len()), PairScratch::default());
+    let scored: Vec<Vec<(usize, Option<Rep>)>> = if parallel {
+        (0..b.len()).into_par_iter().map_init(init, frame).collect()
+    } else {
+        let mut state = init();
+        (0..b.len()).map(|j| frame(&mut state, j)).collect()
+    };
+    for (j, frame) in scored.into_iter().enumerate() {
+        for (at, rep) in frame {
+            pairs[at].b_in_a[j] = rep;
         }
     }
 }
@@ -1611,30 +1656,21 @@ fn match_against(
             .map(|(a, rows, w)| match_pair_rows_wanted(*a, b, rows.clone(), mp, *w, s))
             .collect();
     }
-    // Each worker takes every `threads`-th episode; results are put back in order.
-    let mut parts: Vec<Vec<(usize, PairMatches)>> = Vec::new();
-    std::thread::scope(|sc| {
-        let handles: Vec<_> = scratch
-            .iter_mut()
-            .take(threads)
-            .enumerate()
-            .map(|(t, s)| {
-                sc.spawn(move || {
-                    (t..earlier.len())
-                        .step_by(threads)
-                        .map(|i| {
-                            let (a, rows, w) = &earlier[i];
-                            (i, match_pair_rows_wanted(*a, b, rows.clone(), mp, *w, s))
-                        })
-                        .collect::<Vec<_>>()
-                })
-            })
-            .collect();
-        for h in handles {
-            match h.join() {
-                Ok(p) => parts.push(p),
-                Err(e) => std::panic::resume_unwind(e),
-            }
+    // Each worker takes the next episode when it is done with one (pairs differ widely in
+    // size: their frame ranges and how much of them the bounds skip); results are put back
+    // in order.
+    let next = AtomicUsize::new(0);
+    let mut parts: Vec<Vec<(usize, PairMatches)>> = (0..threads).map(|_| Vec::new()).collect();
+    rayon::scope(|sc| {
+        for (s, part) in scratch.iter_mut().zip(parts.iter_mut()) {
+            let next = &next;
+            sc.spawn(move |_| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                let Some((a, rows, w)) = earlier.get(i) else {
+                    break;
+                };
+                part.push((i, match_pair_rows_wanted(*a, b, rows.clone(), mp, *w, s)));
+            });
         }
     });
     let mut out: Vec<Option<PairMatches>> = (0..earlier.len()).map(|_| None).collect();
@@ -1644,10 +1680,11 @@ fn match_against(
     out.into_iter().map(Option::unwrap_or_default).collect()
 }
 
-/// Relabels a task ([`relabel`]) while the episodes its write added go into the graphs, on
-/// another thread when the writer has two: the labels do not read the graphs, and the
-/// graphs do not read the labels (at 2,500 episodes the inserts were ~8 ms of a write and
-/// the positive selection and stats ran on one core).
+/// Relabels a task ([`relabel`]) while the episodes its write added go into the graphs, as
+/// two tasks of the writer's threads when it has two (the one that finishes first helps
+/// with the other's parallel parts): the labels do not read the graphs, and the graphs do
+/// not read the labels (at 2,500 episodes the inserts were ~8 ms of a write and the positive
+/// selection and stats ran on one core).
 fn index_while_relabelling(
     task: &str,
     ts: &mut TaskState,
@@ -1668,26 +1705,22 @@ fn index_while_relabelling(
                     Some((s, Arc::clone(&m.episode), Arc::clone(&m.g)))
                 })
                 .collect();
-            let snap = std::thread::scope(|sc| {
-                let inserting = sc.spawn(|| {
+            let (took, snap) = rayon::join(
+                || {
                     let t = Instant::now();
                     for (slot, episode, g) in &members {
                         index.insert_episode(*slot, EpisodeView::of(episode, g), Some(episode));
                     }
                     t.elapsed()
-                });
-                let snap = relabel(task, ts, params, version, threads);
-                match inserting.join() {
-                    Ok(took) => tracing::debug!(
-                        task,
-                        episodes = members.len(),
-                        insert_ms = took.as_secs_f64() * 1e3,
-                        "inserted in the graphs while relabelling"
-                    ),
-                    Err(e) => std::panic::resume_unwind(e),
-                }
-                snap
-            });
+                },
+                || relabel(task, ts, params, version, threads),
+            );
+            tracing::debug!(
+                task,
+                episodes = members.len(),
+                insert_ms = took.as_secs_f64() * 1e3,
+                "inserted in the graphs while relabelling"
+            );
             ts.index = Some(index);
             snap
         }
@@ -1773,36 +1806,11 @@ fn relabel(
                 .collect()
         };
         let work: usize = dirty.iter().map(|(_, f)| f.len()).sum();
-        let threads = if work < 4096 { 1 } else { threads.max(1) };
-        let updates: Vec<Vec<FrameUpdate>> = if threads == 1 {
-            dirty.iter().map(compute).collect()
+        // On the writer's threads (see `Writer::pool`) once there is enough to share.
+        let updates: Vec<Vec<FrameUpdate>> = if threads > 1 && work >= 512 {
+            dirty.par_iter().map(compute).collect()
         } else {
-            // Interleaved shares of the dirty episodes; results are put back in order.
-            let mut out: Vec<Vec<FrameUpdate>> = (0..dirty.len()).map(|_| Vec::new()).collect();
-            std::thread::scope(|sc| {
-                let handles: Vec<_> = (0..threads)
-                    .map(|t| {
-                        let (dirty, compute) = (&dirty, &compute);
-                        sc.spawn(move || {
-                            (t..dirty.len())
-                                .step_by(threads)
-                                .map(|i| (i, compute(&dirty[i])))
-                                .collect::<Vec<_>>()
-                        })
-                    })
-                    .collect();
-                for h in handles {
-                    match h.join() {
-                        Ok(part) => {
-                            for (i, u) in part {
-                                out[i] = u;
-                            }
-                        }
-                        Err(e) => std::panic::resume_unwind(e),
-                    }
-                }
-            });
-            out
+            dirty.iter().map(compute).collect()
         };
         for ((slot, _), up) in dirty.iter().zip(updates) {
             if let Some(m) = ts.members[*slot as usize].as_mut() {
@@ -1817,11 +1825,19 @@ fn relabel(
             }
         }
     }
-    for slot in std::mem::take(&mut ts.dirty_episodes) {
-        if let Some(m) = ts.members[slot as usize].as_mut() {
+    let dirty_episodes = std::mem::take(&mut ts.dirty_episodes);
+    let kept = &ts.kept;
+    let update = |(slot, m): (usize, &mut Option<Member>)| {
+        let slot = slot as Slot;
+        if let Some(m) = m.as_mut().filter(|_| dirty_episodes.contains(&slot)) {
             m.advantage = advantage(&m.corrected, params.horizon).into();
-            m.sums = metrics::episode_sums(&m.metrics_view(ts.kept.bests(slot)), params);
+            m.sums = metrics::episode_sums(&m.metrics_view(kept.bests(slot)), params);
         }
+    };
+    if threads > 1 && dirty_episodes.len() >= 64 {
+        ts.members.par_iter_mut().enumerate().for_each(update);
+    } else {
+        ts.members.iter_mut().enumerate().for_each(update);
     }
     let t_frames = t0.elapsed();
     let slots: Vec<Slot> = ts

@@ -457,13 +457,19 @@ pub fn pearson(x: &[f64], y: &[f64]) -> Option<f64> {
 /// Ranks with ties given their average rank (1-based).
 pub fn ranks(x: &[f64]) -> Vec<f64> {
     // Sorted as (key, position) pairs, contiguous, rather than positions through an indirect
-    // comparator: the stats rank up to 10^5 frames three times on every write.
+    // comparator: the stats rank up to 10^5 frames on every write. The positions are
+    // distinct, so any sort gives the same order; a long one is shared with the threads of
+    // rayon's current pool (in the writer, the core that finished the positive selection).
     let mut idx: Vec<(i64, u32)> = x
         .iter()
         .enumerate()
         .map(|(k, &v)| (total_key(v), k as u32))
         .collect();
-    idx.sort_unstable();
+    if idx.len() >= 1 << 15 {
+        rayon::slice::ParallelSliceMut::par_sort_unstable(&mut idx[..]);
+    } else {
+        idx.sort_unstable();
+    }
     let mut r = vec![0.0; x.len()];
     let mut i = 0;
     while i < idx.len() {
