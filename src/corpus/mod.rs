@@ -1827,17 +1827,27 @@ fn relabel(
     }
     let dirty_episodes = std::mem::take(&mut ts.dirty_episodes);
     let kept = &ts.kept;
-    let update = |(slot, m): (usize, &mut Option<Member>)| {
-        let slot = slot as Slot;
-        if let Some(m) = m.as_mut().filter(|_| dirty_episodes.contains(&slot)) {
-            m.advantage = advantage(&m.corrected, params.horizon).into();
-            m.sums = metrics::episode_sums(&m.metrics_view(kept.bests(slot)), params);
-        }
+    let update = |slot: Slot, m: &mut Member| {
+        m.advantage = advantage(&m.corrected, params.horizon).into();
+        m.sums = metrics::episode_sums(&m.metrics_view(kept.bests(slot)), params);
     };
     if threads > 1 && dirty_episodes.len() >= 64 {
-        ts.members.par_iter_mut().enumerate().for_each(update);
+        // Every member is visited to hand the dirty ones out as disjoint borrows.
+        ts.members
+            .par_iter_mut()
+            .enumerate()
+            .filter(|(s, _)| dirty_episodes.contains(&(*s as Slot)))
+            .for_each(|(s, m)| {
+                if let Some(m) = m.as_mut() {
+                    update(s as Slot, m);
+                }
+            });
     } else {
-        ts.members.iter_mut().enumerate().for_each(update);
+        for &slot in &dirty_episodes {
+            if let Some(m) = ts.members[slot as usize].as_mut() {
+                update(slot, m);
+            }
+        }
     }
     let t_frames = t0.elapsed();
     let slots: Vec<Slot> = ts
