@@ -694,6 +694,10 @@ mod tests {
                 "[engine.index]\nquery_stride = 0\n",
                 "engine.index.query_stride",
             ),
+            (
+                "[engine.index]\nnear_radius = -0.1\n",
+                "engine.index.near_radius",
+            ),
         ] {
             std::fs::write(&file, body).unwrap();
             let err = Config::load(Some(&file), |_| None, &Overrides::default()).unwrap_err();

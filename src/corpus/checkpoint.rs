@@ -365,7 +365,10 @@ fn check(
     if ![FORMAT, 3, 1].contains(&m.format) {
         return Err(format!("format {} (this build writes {FORMAT})", m.format));
     }
-    if m.params != opts.params || m.engine != *key {
+    if m.params != opts.params
+        || m.engine.switch_frames != key.switch_frames
+        || !m.engine.index.same_state(&key.index)
+    {
         return Err("made with other engine parameters".into());
     }
     if m.vectors != opts.vectors {

@@ -341,6 +341,25 @@ pub enum EngineMode {
 }
 
 impl EngineMode {
+    /// Whether state (kept lists, graphs, saved labels) made by `other` serves this engine
+    /// ([`IndexParams::same_state`]).
+    pub fn same_state(&self, other: &EngineMode) -> bool {
+        match (self, other) {
+            (EngineMode::Exact, EngineMode::Exact) => true,
+            (
+                EngineMode::Hnsw {
+                    switch_frames: a,
+                    index: ia,
+                },
+                EngineMode::Hnsw {
+                    switch_frames: b,
+                    index: ib,
+                },
+            ) => a == b && ia.same_state(ib),
+            _ => false,
+        }
+    }
+
     /// The mode a config's `engine.kind` names.
     pub fn from_config(c: &crate::config::EngineConfig) -> Self {
         match c.kind.as_str() {
@@ -592,7 +611,7 @@ fn load_saved_labels(
     {
         return None;
     }
-    if saved.engine != Some(opts.engine) {
+    if !saved.engine.is_some_and(|e| e.same_state(&opts.engine)) {
         tracing::info!(
             "{SAVED_LABELS} was computed by another engine or other index settings: recomputing"
         );

@@ -70,6 +70,15 @@ pub struct IndexParams {
     pub ef_search: usize,
     /// Candidate episodes each query frame nominates (`c`; at least the cap `m`).
     pub episodes_per_query: usize,
+    /// Neighbours asked of a far band: one whose every frame lies more than `near_radius`
+    /// from the query frame (in the outer part of its `[g − τ, g + τ]` window). Such bands
+    /// hold few of a query's nearest episodes, as similar frames lie close in time, but cost
+    /// a full search each; 0 skips them. `episodes_per_query` or more asks them as much as
+    /// the near bands (what versions before this setting did).
+    pub far_neighbours: usize,
+    /// How close (normalised time) to a query frame a band must reach to be asked for the
+    /// full `episodes_per_query`; see `far_neighbours`.
+    pub near_radius: f64,
     /// Every `query_stride`-th frame of a new episode is a query (and its last frame):
     /// neighbouring frames nominate the same episodes.
     pub query_stride: usize,
@@ -114,6 +123,12 @@ impl Default for IndexParams {
             // and 64 reached 0.975 (target 0.95; bench/RESULTS.md). 56 with every 8th frame
             // indexed: see `insert_stride`.
             episodes_per_query: 56,
+            // 0: at 1,000 episodes skipping the far bands left the pairs matched, the recall
+            // and the label error as they were (0.802 / 0.9879 / 0.00061 against 0.800 /
+            // 0.9878 / 0.00061), and at ~1,500 episodes a fifth of the searches held 0.8% of
+            // the nominations; a tenth less search time (bench/RESULTS.md, session 19).
+            far_neighbours: 0,
+            near_radius: 0.2,
             query_stride: 3,
             // Whole episodes: at 300 episodes a radius of 0.2 / 0.1 / 0.05 cost 0.03 / 0.05 /
             // 0.06 of recall (bench/RESULTS.md), which the recall target cannot spare.
@@ -180,6 +195,12 @@ impl IndexParams {
                 self.match_radius
             ));
         }
+        if !(self.near_radius.is_finite() && self.near_radius >= 0.0) {
+            return Err(format!(
+                "index.near_radius must be a finite number ≥ 0, got {}",
+                self.near_radius
+            ));
+        }
         if !(self.rebuild_dead_share > 0.0 && self.rebuild_dead_share <= 1.0) {
             return Err(format!(
                 "index.rebuild_dead_share must be in (0, 1], got {}",
@@ -187,6 +208,19 @@ impl IndexParams {
             ));
         }
         Ok(())
+    }
+
+    /// Whether graphs and kept lists made with `other` serve for these settings: equal but
+    /// for `far_neighbours` and `near_radius`, which only choose the far bands' breadth for
+    /// the writes to come (so a checkpoint made before them, or with other values, is still
+    /// loaded rather than rebuilt from the store).
+    pub fn same_state(&self, other: &IndexParams) -> bool {
+        *self
+            == IndexParams {
+                far_neighbours: self.far_neighbours,
+                near_radius: self.near_radius,
+                ..*other
+            }
     }
 
     fn bands(&self) -> usize {
@@ -314,7 +348,8 @@ where
 
 /// Settings as recorded by a past version (stats, checkpoint manifests). Those recorded
 /// before `match_radius`, `min_nominations` and `sure_rank` existed matched whole episodes
-/// (radius 1) and every nominated one, whatever today's defaults.
+/// (radius 1) and every nominated one, whatever today's defaults; those recorded before
+/// `far_neighbours` asked far bands as much as near ones.
 pub fn recorded<'de, D>(d: D) -> Result<IndexParams, D::Error>
 where
     D: serde::Deserializer<'de>,
@@ -327,6 +362,11 @@ fn recorded_from(mut v: serde_json::Value) -> Result<IndexParams, serde_json::Er
         map.entry("match_radius").or_insert(serde_json::json!(1.0));
         map.entry("min_nominations").or_insert(serde_json::json!(1));
         map.entry("sure_rank").or_insert(serde_json::json!(0));
+        let c = map
+            .get("episodes_per_query")
+            .cloned()
+            .unwrap_or(serde_json::json!(IndexParams::default().episodes_per_query));
+        map.entry("far_neighbours").or_insert(c);
     }
     serde_json::from_value(v)
 }
@@ -702,10 +742,11 @@ impl TaskIndex {
 
     /// The `c` live episodes closest to one projected query frame within its band.
     ///
-    /// Each overlapping band is asked for `c` neighbours; only if all of them together hold
-    /// fewer than `c` distinct live in-band episodes is the breadth doubled (up to `8c`), and
-    /// a band stops being asked once it is exhausted or its farthest neighbour can no longer
-    /// reach the keep threshold.
+    /// Each overlapping band within `near_radius` of the query is asked for `c` neighbours,
+    /// and each far one (see [`IndexParams::far_neighbours`]) once for `far_neighbours`; only
+    /// if all of them together hold fewer than `c` distinct live in-band episodes is the near
+    /// bands' breadth doubled (up to `8c`), and a band stops being asked once it is exhausted
+    /// or its farthest neighbour can no longer reach the keep threshold.
     fn nominate(&self, q: &[f32], g: f64) -> Vec<Slot> {
         with_query(q, || self.nominate_query(g))
     }
@@ -718,16 +759,29 @@ impl TaskIndex {
         // Projected squared distance beyond which similarity cannot reach `keep`.
         let reach = 2.0 * (1.0 - self.keep) as f32;
         let mut best: HashMap<Slot, f32> = HashMap::new();
-        let mut open: Vec<&BandGraph> = self.bands[first..=last]
+        // Far bands are asked once, for `far` neighbours at a breadth scaled to match.
+        let (w, near) = (self.params.band_width, self.params.near_radius);
+        let far = self.params.far_neighbours.min(c);
+        let far_ef = (self.params.ef_search * far).div_ceil(c.max(1)).max(far);
+        let mut open: Vec<(&BandGraph, bool)> = self.bands[first..=last]
             .iter()
-            .filter(|b| !b.frames.is_empty())
+            .enumerate()
+            .map(|(i, band)| {
+                let (lo, hi) = ((first + i) as f64 * w, (first + i + 1) as f64 * w);
+                (band, (lo - g).max(g - hi) > near)
+            })
+            .filter(|&(band, is_far)| !(band.frames.is_empty() || (is_far && far == 0)))
             .collect();
         let mut want = c;
         while !open.is_empty() {
-            open.retain(|band| {
+            open.retain(|&(band, is_far)| {
                 let size = band.frames.len();
-                let k = want.min(size);
-                let hits = band.graph.search(&[QUERY], k, self.params.ef_search.max(k));
+                let (k, ef) = if is_far && far < c {
+                    (far.min(size), far_ef)
+                } else {
+                    (want.min(size), self.params.ef_search)
+                };
+                let hits = band.graph.search(&[QUERY], k, ef.max(k));
                 for h in &hits {
                     let Some(f) = band.frames.get(h.d_id) else {
                         continue;
@@ -739,7 +793,7 @@ impl TaskIndex {
                     *e = e.min(h.distance);
                 }
                 let farthest = hits.last().map_or(f32::INFINITY, |h| h.distance);
-                hits.len() >= k && k < size && farthest * farthest <= reach
+                !(is_far && far < c) && hits.len() >= k && k < size && farthest * farthest <= reach
             });
             if best.len() >= c || want >= 8 * c {
                 break;
@@ -855,7 +909,7 @@ pub fn candidate_pairs(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::validate;
+    use crate::model::{time_labels, validate, EpisodeRecord};
     use crate::synth::{generate, SynthConfig};
 
     fn episodes(n: usize) -> Vec<Arc<Episode>> {
@@ -871,9 +925,10 @@ mod tests {
         .collect()
     }
 
-    /// Settings recorded before `match_radius`, `min_nominations` and `sure_rank` existed read
-    /// as what those versions did (whole episodes, every nominated one), not as today's
-    /// defaults; settings recorded with them read back unchanged.
+    /// Settings recorded before `match_radius`, `min_nominations`, `sure_rank` and
+    /// `far_neighbours` existed read as what those versions did (whole episodes, every
+    /// nominated one, far bands asked like near ones), not as today's defaults; settings
+    /// recorded with them read back unchanged.
     #[test]
     fn settings_recorded_before_the_nomination_keys_read_as_those_versions_did() {
         let now = IndexParams {
@@ -881,12 +936,19 @@ mod tests {
             match_radius: 0.4,
             min_nominations: 3,
             sure_rank: 5,
+            episodes_per_query: 40,
+            far_neighbours: 9,
             ..IndexParams::default()
         };
         let mut old = serde_json::to_value(now).expect("json");
         assert_eq!(recorded_from(old.clone()).expect("read"), now);
         if let Some(m) = old.as_object_mut() {
-            for k in ["match_radius", "min_nominations", "sure_rank"] {
+            for k in [
+                "match_radius",
+                "min_nominations",
+                "sure_rank",
+                "far_neighbours",
+            ] {
                 assert!(m.remove(k).is_some(), "{k} is recorded");
             }
         }
@@ -897,9 +959,99 @@ mod tests {
                 match_radius: 1.0,
                 min_nominations: 1,
                 sure_rank: 0,
+                far_neighbours: 40,
                 ..now
             }
         );
+    }
+
+    /// A far band (every frame more than a band width from the query) is asked for
+    /// `far_neighbours`, or not at all with 0: here the only frame like the query lies in one,
+    /// so its episode is nominated first unless far bands are skipped.
+    #[test]
+    fn far_bands_are_asked_for_far_neighbours_or_skipped() {
+        let n = 40usize;
+        let g = time_labels(&(0..n as u64).collect::<Vec<_>>(), n as u64);
+        let episode = |id: &str, row: &dyn Fn(f64) -> Vec<f32>| {
+            let rec: EpisodeRecord = serde_json::from_value(serde_json::json!({
+                "episode_id": id,
+                "embeddings": g.iter().map(|&x| row(x)).collect::<Vec<_>>(),
+            }))
+            .expect("record");
+            Arc::new(validate(rec).expect("valid episode"))
+        };
+        // Like the query only at g = 0.175 (band 0, far from a query at 0.45); the others
+        // are alike everywhere, less so.
+        let eps = [
+            episode("far", &|x| {
+                if (0.16..0.19).contains(&x) {
+                    vec![1.0, 0.0, 0.0]
+                } else {
+                    vec![0.0, 1.0, 0.0]
+                }
+            }),
+            episode("near", &|_| vec![0.8, 0.6, 0.0]),
+            episode("weak", &|_| vec![0.6, 0.8, 0.0]),
+        ];
+        let indexed: Vec<ToIndex<'_>> = eps
+            .iter()
+            .enumerate()
+            .map(|(s, e)| {
+                let view = EpisodeView {
+                    embeddings: e.embeddings.view(),
+                    g: &g,
+                    dim: e.dim,
+                };
+                (s as Slot, view, Some(e))
+            })
+            .collect();
+        let nominated = |far: usize, near: f64| {
+            let params = IndexParams {
+                episodes_per_query: 2,
+                far_neighbours: far,
+                near_radius: near,
+                insert_stride: 1,
+                ..IndexParams::default()
+            };
+            let index = TaskIndex::build(params, 0.3, 0.0, &indexed);
+            index.nominate(&[1.0, 0.0, 0.0], 0.45)
+        };
+        assert_eq!(nominated(2, 0.2), [0, 1], "asked like a near band");
+        assert_eq!(nominated(1, 0.2), [0, 1], "asked for one neighbour");
+        assert_eq!(nominated(0, 0.2), [1, 2], "skipped");
+        assert_eq!(nominated(0, 0.3), [0, 1], "near: within 0.3 of the query");
+    }
+
+    /// State made with other far-band settings serves (they only steer the writes to come);
+    /// any other setting, or the graphs' own, does not.
+    #[test]
+    fn state_made_with_other_far_band_settings_serves() {
+        let now = IndexParams::default();
+        let old = recorded_from(serde_json::json!({"episodes_per_query": 56})).expect("read");
+        assert_eq!(old.far_neighbours, 56, "recorded as that version searched");
+        assert!(now.same_state(&old));
+        let other = IndexParams {
+            near_radius: 0.05,
+            far_neighbours: 9,
+            ..now
+        };
+        assert!(now.same_state(&other) && other.same_state(&now));
+        for changed in [
+            IndexParams {
+                ef_search: 65,
+                ..now
+            },
+            IndexParams {
+                insert_stride: 7,
+                ..now
+            },
+            IndexParams {
+                episodes_per_query: 57,
+                ..now
+            },
+        ] {
+            assert!(!now.same_state(&changed), "{changed:?}");
+        }
     }
 
     #[test]
