@@ -534,7 +534,10 @@ pub(super) fn restore(w: &mut Writer, ck: Checkpoint, episodes: Vec<StoredEpisod
         }
         if let Some(ixf) = file.index {
             let members = &ts.members;
-            let (index, report) = TaskIndex::load(ixf, &ck.dir, &|s| episode_of(members, s));
+            let (mut index, report) = TaskIndex::load(ixf, &ck.dir, &|s| episode_of(members, s));
+            if let EngineMode::Hnsw { index: ip, .. } = &w.opts.engine {
+                index.set_search(ip);
+            }
             out.bands_loaded += report.loaded;
             out.bands_rebuilt += report.rebuilt;
             ts.index = Some(index);

@@ -441,6 +441,13 @@ impl TaskIndex {
         self.live_count
     }
 
+    /// Takes the far-band search settings of `p` (those [`IndexParams::same_state`] lets
+    /// differ from what the index was made with).
+    pub fn set_search(&mut self, p: &IndexParams) {
+        self.params.far_neighbours = p.far_neighbours;
+        self.params.near_radius = p.near_radius;
+    }
+
     fn band_of(&self, g: f64) -> usize {
         let nb = self.bands.len();
         ((g / self.params.band_width).floor().max(0.0) as usize).min(nb - 1)

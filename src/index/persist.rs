@@ -66,10 +66,74 @@ pub struct BandFile {
     pub graph: Option<(String, [FileSum; 2])>,
 }
 
+/// The settings as a state file holds them: bincode is positional, so this keeps the
+/// fields [`IndexParams`] had when the file format was set, in their order. Those added
+/// since (`far_neighbours`, `near_radius`) only steer the searches of writes to come: they
+/// are not stored, and a loaded index takes them from the running configuration
+/// ([`TaskIndex::set_search`]).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+pub struct FileParams {
+    band_width: f64,
+    proj_dim: usize,
+    links: usize,
+    ef_construction: usize,
+    ef_search: usize,
+    episodes_per_query: usize,
+    query_stride: usize,
+    match_radius: f64,
+    min_nominations: usize,
+    sure_rank: usize,
+    insert_stride: usize,
+    fit_frames: usize,
+    rebuild_dead_share: f64,
+}
+
+impl From<IndexParams> for FileParams {
+    fn from(p: IndexParams) -> Self {
+        FileParams {
+            band_width: p.band_width,
+            proj_dim: p.proj_dim,
+            links: p.links,
+            ef_construction: p.ef_construction,
+            ef_search: p.ef_search,
+            episodes_per_query: p.episodes_per_query,
+            query_stride: p.query_stride,
+            match_radius: p.match_radius,
+            min_nominations: p.min_nominations,
+            sure_rank: p.sure_rank,
+            insert_stride: p.insert_stride,
+            fit_frames: p.fit_frames,
+            rebuild_dead_share: p.rebuild_dead_share,
+        }
+    }
+}
+
+impl From<FileParams> for IndexParams {
+    /// The stored settings, with today's defaults for those the file does not hold.
+    fn from(f: FileParams) -> Self {
+        IndexParams {
+            band_width: f.band_width,
+            proj_dim: f.proj_dim,
+            links: f.links,
+            ef_construction: f.ef_construction,
+            ef_search: f.ef_search,
+            episodes_per_query: f.episodes_per_query,
+            query_stride: f.query_stride,
+            match_radius: f.match_radius,
+            min_nominations: f.min_nominations,
+            sure_rank: f.sure_rank,
+            insert_stride: f.insert_stride,
+            fit_frames: f.fit_frames,
+            rebuild_dead_share: f.rebuild_dead_share,
+            ..IndexParams::default()
+        }
+    }
+}
+
 /// Everything of a [`TaskIndex`] but the graphs themselves.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct IndexFile {
-    pub params: IndexParams,
+    pub params: FileParams,
     pub tau: f64,
     pub keep: f64,
     pub proj: Projection,
@@ -144,7 +208,7 @@ impl TaskIndex {
             });
         }
         Ok(IndexFile {
-            params: self.params,
+            params: self.params.into(),
             tau: self.tau,
             keep: self.keep,
             proj: self.proj.clone(),
@@ -170,6 +234,7 @@ impl TaskIndex {
             live,
             bands: files,
         } = file;
+        let params = IndexParams::from(params);
         let mut index = TaskIndex::new(params, tau, keep, proj);
         index.live_count = live.iter().filter(|&&l| l).count();
         index.live = live;
