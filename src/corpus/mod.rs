@@ -29,7 +29,7 @@ use serde::Serialize;
 mod checkpoint;
 mod kept;
 
-use crate::correct::advantage::{advantage, positive_labels_near, Bracket};
+use crate::correct::advantage::{advantage, positive_update, Selection};
 use crate::correct::bound::{BoundBasis, BoundRows};
 use crate::correct::exact::{
     match_pair_rows_wanted, nomination_margin, score_deferred, EpisodeView, MatchParams,
@@ -869,8 +869,9 @@ struct TaskState {
     /// The band graphs, once the task has switched to the hnsw engine (it never switches
     /// back: the graphs are kept up to date through deletions).
     index: Option<TaskIndex>,
-    /// Where the last positive threshold was, for the next write's selection to start there.
-    positive_bracket: Option<Bracket>,
+    /// Where the last positive threshold was, for the next write's selection to start there
+    /// and relabel only the episodes it can change.
+    positive_selection: Option<Selection>,
     /// The ground truth's ranks over the episodes the stats last sampled.
     truth_ranks: Option<metrics::TruthRanks>,
     /// With the index and `bound_dim`: the bound basis and each live episode's bound rows.
@@ -1881,10 +1882,11 @@ fn relabel(
         .collect();
     let kept = &ts.kept;
     let advs: Vec<&[f64]> = members.iter().map(|m| &m.advantage[..]).collect();
-    let (bracket, truth_ranks) = (&mut ts.positive_bracket, &mut ts.truth_ranks);
+    let changed: Vec<bool> = slots.iter().map(|s| dirty_episodes.contains(s)).collect();
+    let (selection, truth_ranks) = (&mut ts.positive_selection, &mut ts.truth_ranks);
     let mut select = || {
         let t = Instant::now();
-        let p = positive_labels_near(&advs, params.positive_frac, bracket);
+        let p = positive_update(&advs, &changed, params.positive_frac, selection);
         (p, t.elapsed())
     };
     let mut aggregate = || {
@@ -1927,7 +1929,7 @@ fn relabel(
         let Some(m) = ts.members[s as usize].as_mut() else {
             continue;
         };
-        if *m.positive != *p {
+        if let Some(p) = p.filter(|p| *m.positive != **p) {
             m.positive = p.into();
         }
         let m = &*m;

@@ -47,15 +47,28 @@ pub fn positive_count(n: usize, q: f64) -> usize {
 /// ingest order. All frames are ordered by advantage descending (ties: earlier episode, then
 /// smaller frame), and the first `ceil(q · N)` are positive.
 pub fn positive_labels(advantages: &[&[f64]], q: f64) -> Vec<Vec<bool>> {
-    positive_labels_near(advantages, q, &mut None)
+    let changed = vec![true; advantages.len()];
+    select_update(advantages, &changed, q, &mut None, 0)
+        .0
+        .into_iter()
+        .map(Option::unwrap_or_default)
+        .collect()
 }
 
-/// Keys around the last selected threshold, for the next selection of a task that changes a
-/// little between writes: see [`positive_labels_near`].
+/// Keys around a selected threshold, for the next selection of a task that changes a little
+/// between writes: see [`positive_update`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Bracket {
+struct Bracket {
     lo: i64,
     hi: i64,
+}
+
+/// What a selection leaves for the next one of the same task: its threshold (the
+/// `count`-th largest key) and the keys around it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Selection {
+    kth: i64,
+    bracket: Bracket,
 }
 
 /// Frames kept on each side of the threshold in a [`Bracket`]. A write moves the threshold
@@ -64,58 +77,77 @@ pub struct Bracket {
 /// costs one full selection.
 const BRACKET_SIDE: usize = 4096;
 
-/// [`positive_labels`], starting from `bracket`, the keys around the previous selection's
-/// threshold, and leaving there the bracket of this one.
+/// [`positive_labels`] of a task selected before, as what changed: for each episode, its
+/// new labels, or `None` where they are the ones it has. `last` is what the previous
+/// selection left (`None`: select afresh, every episode `Some`), and is left for the next
+/// one; `changed[e]` says that episode `e` is new or its advantages changed since then.
+/// The caller keeps, for every episode not changed, the labels the selections gave it.
 ///
-/// The threshold is the `count`-th largest key. With a bracket `[lo, hi]`, one pass counts
-/// the keys above `hi` (`A`) and gathers those inside; if `A < count ≤ A + inside`, the
-/// threshold is among the gathered keys (every key outside is above all of them or below
-/// all of them), and is selected there. Otherwise, or with no bracket, it is selected among
-/// all keys. The labels are the same either way: the bracket only says where to look.
-pub fn positive_labels_near(
+/// The threshold is the `count`-th largest key. With the last bracket `[lo, hi]`, one pass
+/// counts the keys above `hi` (`A`) and gathers those inside; if `A < count ≤ A + inside`,
+/// the threshold is among the gathered keys (every key outside is above all of them or
+/// below all of them), and is selected there. Otherwise it is selected among all keys. An
+/// episode not changed keeps its labels unless it has a key between the last threshold and
+/// this one (both inside the bracket, so such keys are among those gathered): its other
+/// keys are above both or below both, and none is a tie at either threshold.
+pub fn positive_update(
     advantages: &[&[f64]],
+    changed: &[bool],
     q: f64,
-    bracket: &mut Option<Bracket>,
-) -> Vec<Vec<bool>> {
-    select_near(advantages, q, bracket, BRACKET_SIDE).0
+    last: &mut Option<Selection>,
+) -> Vec<Option<Vec<bool>>> {
+    select_update(advantages, changed, q, last, BRACKET_SIDE).0
 }
 
-/// [`positive_labels_near`] with `side` keys on each side of a bracket; also says whether
-/// the threshold was found inside the bracket it was given.
-fn select_near(
+/// [`positive_update`] with `side` keys on each side of a bracket; also says whether the
+/// threshold was found inside the bracket it was given.
+fn select_update(
     advantages: &[&[f64]],
+    changed: &[bool],
     q: f64,
-    bracket: &mut Option<Bracket>,
+    last: &mut Option<Selection>,
     side: usize,
-) -> (Vec<Vec<bool>>, bool) {
+) -> (Vec<Option<Vec<bool>>>, bool) {
     let n: usize = advantages.iter().map(|r| r.len()).sum();
     let count = positive_count(n, q);
     if count == 0 || count >= n {
-        *bracket = None;
+        *last = None;
         let all = advantages
             .iter()
-            .map(|r| vec![count > 0; r.len()])
+            .map(|r| Some(vec![count > 0; r.len()]))
             .collect();
         return (all, false);
     }
-    let keys = || advantages.iter().flat_map(|r| r.iter().map(|&v| key(v)));
-    let near = bracket.and_then(|b| {
+    let near = last.and_then(|sel| {
+        let b = sel.bracket;
         let mut above = 0usize;
-        let mut inside: Vec<i64> = Vec::with_capacity(4 * side);
-        for k in keys() {
-            if k > b.hi {
-                above += 1;
-            } else if k >= b.lo {
-                inside.push(k);
+        // The keys inside the bracket, with their episodes.
+        let mut inside: Vec<(i64, u32)> = Vec::with_capacity(4 * side);
+        for (e, r) in advantages.iter().enumerate() {
+            for &v in r.iter() {
+                let k = key(v);
+                if k > b.hi {
+                    above += 1;
+                } else if k >= b.lo {
+                    inside.push((k, e as u32));
+                }
             }
         }
         (above < count && count <= above + inside.len()).then(|| {
+            let mut keys: Vec<i64> = inside.iter().map(|&(k, _)| k).collect();
             // The (count − above)-th largest of the gathered keys.
-            let at = inside.len() - (count - above);
-            let kth = *inside.select_nth_unstable(at).1;
+            let at = keys.len() - (count - above);
+            let kth = *keys.select_nth_unstable(at).1;
             // Every key above the bracket is above `kth`, every one below it below.
-            let above = above + greater(&inside[at + 1..], kth);
-            (kth, above, bracket_at(&mut inside, at, side))
+            let above = above + greater(&keys[at + 1..], kth);
+            let (lo, hi) = (kth.min(sel.kth), kth.max(sel.kth));
+            let mut redo = changed.to_vec();
+            for &(k, e) in &inside {
+                if (lo..=hi).contains(&k) {
+                    redo[e as usize] = true;
+                }
+            }
+            (kth, above, bracket_at(&mut keys, at, side), Some(redo))
         })
     });
     let hit = near.is_some();
@@ -123,26 +155,37 @@ fn select_near(
     // plain integer keys: every frame above it is positive, and of the frames equal to it
     // the first ones in (episode, frame) order, up to `count`. At 10^4 episodes selecting
     // on (value, episode, frame) triples took 10–30 ms of every write.
-    let (kth, above, next) = near.unwrap_or_else(|| {
-        let mut all: Vec<i64> = keys().collect();
+    let (kth, above, next, redo) = near.unwrap_or_else(|| {
+        let mut all: Vec<i64> = advantages
+            .iter()
+            .flat_map(|r| r.iter().map(|&v| key(v)))
+            .collect();
         let at = n - count;
         let kth = *all.select_nth_unstable(at).1;
         let above = greater(&all[at + 1..], kth);
-        (kth, above, bracket_at(&mut all, at, side))
+        (kth, above, bracket_at(&mut all, at, side), None)
     });
-    *bracket = next;
+    *last = next.map(|bracket| Selection { kth, bracket });
+    // Only the episodes that can hold a tie at `kth` spend the ties, and all of them are
+    // relabelled, in order.
     let mut ties = count - above;
     let labels = advantages
         .iter()
-        .map(|r| {
-            r.iter()
+        .enumerate()
+        .map(|(e, r)| {
+            if redo.as_ref().is_some_and(|redo| !redo[e]) {
+                return None;
+            }
+            let labels = r
+                .iter()
                 .map(|&v| {
                     let k = key(v);
                     let tie = k == kth && ties > 0;
                     ties -= usize::from(tie);
                     k > kth || tie
                 })
-                .collect()
+                .collect();
+            Some(labels)
         })
         .collect();
     (labels, hit)
@@ -219,9 +262,10 @@ mod tests {
             proptest::prop_assert_eq!(positive_labels(&refs, q), positive_by_sort(&refs, q));
         }
 
-        /// A task changing write by write (episodes added, some advantages moved, ties and
-        /// ±0 among them), selected each time from the previous write's bracket: the labels
-        /// are the sorted definition's, and the bracket is used.
+        /// A task changing write by write (episodes added and deleted, some advantages
+        /// moved, ties and ±0 among them), each selection starting from what the previous
+        /// one left and relabelling only what it can change: the labels the caller holds
+        /// are the sorted definition's, the bracket is used, and episodes are left alone.
         #[test]
         fn positives_near_the_last_threshold_are_the_same(
             seed in 1u64..u64::MAX,
@@ -232,25 +276,43 @@ mod tests {
             let mut draw = |scale: u64| (rng() % scale) as usize;
             let pool = [0.25, -0.0, 0.0, 0.5, -0.125, 0.125, 1.0, -1.0];
             let mut eps: Vec<Vec<f64>> = Vec::new();
-            let (mut bracket, mut hits) = (None, 0);
+            let mut held: Vec<Vec<bool>> = Vec::new();
+            let (mut last, mut hits, mut left) = (None, 0, 0);
             for _ in 0..40 {
+                let mut changed = vec![false; eps.len()];
                 let len = draw(9);
                 let fresh: Vec<f64> = (0..len)
                     .map(|_| if draw(2) == 0 { pool[draw(8)] } else { draw(1000) as f64 / 997.0 })
                     .collect();
                 eps.push(fresh);
+                held.push(Vec::new());
+                changed.push(true);
                 for _ in 0..draw(4) {
                     let e = draw(eps.len() as u64);
                     if let Some(v) = eps[e].iter_mut().next() {
                         *v = pool[draw(8)];
+                        changed[e] = true;
                     }
                 }
+                if draw(5) == 0 {
+                    let e = draw(eps.len() as u64);
+                    eps.remove(e);
+                    held.remove(e);
+                    changed.remove(e);
+                }
                 let refs: Vec<&[f64]> = eps.iter().map(|e| &e[..]).collect();
-                let (got, hit) = select_near(&refs, q, &mut bracket, side);
+                let (got, hit) = select_update(&refs, &changed, q, &mut last, side);
                 hits += usize::from(hit);
-                proptest::prop_assert_eq!(got, positive_by_sort(&refs, q));
+                for (h, g) in held.iter_mut().zip(got) {
+                    match g {
+                        Some(g) => *h = g,
+                        None => left += 1,
+                    }
+                }
+                proptest::prop_assert_eq!(&held, &positive_by_sort(&refs, q));
             }
             proptest::prop_assert!(hits > 0, "the bracket was never used");
+            proptest::prop_assert!(left > 0, "every episode was relabelled every time");
         }
     }
 
