@@ -242,6 +242,7 @@ pub fn episode_sums(e: &EpisodeView<'_>, params: &Params) -> EpisodeSums {
     }
     let truth = e.progress_true.map(|p| {
         let true_r = advantage(p, params.horizon);
+        let truth_ranks = ranks(p);
         let (mut tp, mut fp, mut fneg) = (0, 0, 0);
         for (r, t) in e.advantage.iter().zip(&true_r) {
             match (*r < NEG_ADV, *t < NEG_ADV) {
@@ -253,8 +254,8 @@ pub fn episode_sums(e: &EpisodeView<'_>, params: &Params) -> EpisodeSums {
         }
         TruthSums {
             frames: p.len() as u64,
-            voc_corrected: spearman(e.corrected, p),
-            voc_time: spearman(e.g, p),
+            voc_corrected: pearson(&ranks(e.corrected), &truth_ranks),
+            voc_time: pearson(&ranks(e.g), &truth_ranks),
             abs_corrected: e.corrected.iter().zip(p).map(|(c, p)| (c - p).abs()).sum(),
             abs_time: e.g.iter().zip(p).map(|(g, p)| (g - p).abs()).sum(),
             tp,
@@ -295,19 +296,50 @@ pub fn global_spearmans(episodes: &[&EpisodeView<'_>]) -> Spearmans {
     global_spearmans_with(episodes, &[], &mut None)
 }
 
-/// What [`global_spearmans_with`] keeps between calls: the ranks of the ground truth and
-/// the Spearman of `g`, which depend only on which episodes were ranked (their `g` and
-/// `progress_true` never change).
+/// What [`global_spearmans_with`] keeps between calls: the frames it ranked last, per
+/// series, with their (key, position) pairs in ranking order, so that the next call sorts
+/// only what changed and merges it in. `p` and `g` never change for an episode; `ĝ`
+/// changes in the few frames a write touched; a task that grows adds episodes at the end.
 #[derive(Debug, Default)]
 pub struct TruthRanks {
     ids: Vec<u64>,
-    ranks: Vec<f64>,
-    time: Option<f64>,
+    truth: Ranked,
+    time: Ranked,
+    corrected: Ranked,
+    /// Ranks of the ground truth, and the Spearman of `g` with it.
+    truth_ranks: Vec<f64>,
+    time_spearman: Option<f64>,
+}
+
+/// Values and their [`sorted_keys`].
+#[derive(Debug, Default)]
+struct Ranked {
+    values: Vec<f64>,
+    sorted: Vec<(i64, u32)>,
+}
+
+impl Ranked {
+    /// Re-sorts for `values`, which keep the old ones' positions (and may add some after
+    /// them) when `extends`; otherwise ranks them afresh.
+    fn update(&mut self, values: Vec<f64>, extends: bool) {
+        self.sorted = if extends {
+            resorted_keys(&values, &self.values, &self.sorted)
+        } else {
+            sorted_keys(&values)
+        };
+        self.values = values;
+    }
+
+    fn ranks(&self) -> Vec<f64> {
+        ranks_of_sorted(&self.values, &self.sorted)
+    }
 }
 
 /// [`global_spearmans`], for episodes named by `ids` (one per episode, unique; empty: no
-/// reuse). When `ids` are those of the last call, the ground truth's ranks and the time
-/// Spearman are taken from `cache` and only `ĝ` is ranked (one sort instead of three).
+/// reuse). When `ids` are those of the last call, or those followed by more, the frames
+/// of the episodes ranked before keep their places in `cache`'s sorted keys: only the
+/// frames whose values changed (the `ĝ` a write touched) and those of the added episodes
+/// are sorted and merged in. The result is what ranking everything again gives.
 pub fn global_spearmans_with(
     episodes: &[&EpisodeView<'_>],
     ids: &[u64],
@@ -320,30 +352,29 @@ pub fn global_spearmans_with(
     if c_all.is_empty() {
         return Spearmans::default();
     }
-    let reuse = !ids.is_empty()
-        && cache
-            .as_ref()
-            .is_some_and(|c| c.ids == ids && c.ranks.len() == c_all.len());
-    if !reuse {
+    let c = cache.get_or_insert_with(TruthRanks::default);
+    // The episodes ranked last, in the same order, at the start of these ones: their
+    // frames are at the same positions (an episode's length never changes).
+    let extends = !ids.is_empty()
+        && ids.starts_with(&c.ids)
+        && c.corrected.values.len() <= c_all.len()
+        && c.truth.values.len() == c.corrected.values.len();
+    if !extends || ids.len() > c.ids.len() || c.truth_ranks.len() != c_all.len() {
         let p_all: Vec<f64> = with_truth()
             .flat_map(|e| e.progress_true.into_iter().flatten().copied())
             .collect();
         let g_all: Vec<f64> = with_truth().flat_map(|e| e.g.iter().copied()).collect();
-        let rp = ranks(&p_all);
-        let time = pearson(&ranks(&g_all), &rp);
-        *cache = Some(TruthRanks {
-            ids: ids.to_vec(),
-            ranks: rp,
-            time,
-        });
+        c.truth.update(p_all, extends);
+        c.time.update(g_all, extends);
+        c.truth_ranks = c.truth.ranks();
+        c.time_spearman = pearson(&c.time.ranks(), &c.truth_ranks);
+        c.ids = ids.to_vec();
     }
-    let Some(c) = cache.as_ref() else {
-        return Spearmans::default();
-    };
+    c.corrected.update(c_all, extends);
     let out = Spearmans {
-        corrected: pearson(&ranks(&c_all), &c.ranks),
-        time: c.time,
-        frames: c_all.len(),
+        corrected: pearson(&c.corrected.ranks(), &c.truth_ranks),
+        time: c.time_spearman,
+        frames: c.corrected.values.len(),
     };
     if ids.is_empty() {
         *cache = None;
@@ -456,6 +487,11 @@ pub fn pearson(x: &[f64], y: &[f64]) -> Option<f64> {
 
 /// Ranks with ties given their average rank (1-based).
 pub fn ranks(x: &[f64]) -> Vec<f64> {
+    ranks_of_sorted(x, &sorted_keys(x))
+}
+
+/// `x`'s (key, position) pairs in ascending order, the order [`ranks`] ranks in.
+fn sorted_keys(x: &[f64]) -> Vec<(i64, u32)> {
     // Sorted as (key, position) pairs, contiguous, rather than positions through an indirect
     // comparator: the stats rank up to 10^5 frames on every write. The positions are
     // distinct, so any sort gives the same order; a long one is shared with the threads of
@@ -470,6 +506,41 @@ pub fn ranks(x: &[f64]) -> Vec<f64> {
     } else {
         idx.sort_unstable();
     }
+    idx
+}
+
+/// [`sorted_keys`] of `x`, given `prev_sorted`, those of `prev` (no longer than `x`, its
+/// values at the same positions): the pairs of the positions whose value is bit for bit the
+/// same keep their order, and those of the others (and of the positions past `prev`) are
+/// sorted alone and merged in. The pairs are distinct, so the merge is the order a full
+/// sort gives. Past half of the positions changed, a full sort is as cheap.
+fn resorted_keys(x: &[f64], prev: &[f64], prev_sorted: &[(i64, u32)]) -> Vec<(i64, u32)> {
+    if prev.len() > x.len() || prev_sorted.len() != prev.len() {
+        return sorted_keys(x);
+    }
+    let same = |k: usize| k < prev.len() && x[k].to_bits() == prev[k].to_bits();
+    let mut changed: Vec<(i64, u32)> = (0..x.len())
+        .filter(|&k| !same(k))
+        .map(|k| (total_key(x[k]), k as u32))
+        .collect();
+    if changed.len() * 2 > x.len() {
+        return sorted_keys(x);
+    }
+    changed.sort_unstable();
+    let mut out = Vec::with_capacity(x.len());
+    let mut new = changed.into_iter().peekable();
+    for &old in prev_sorted.iter().filter(|&&(_, k)| same(k as usize)) {
+        while let Some(n) = new.next_if(|n| *n < old) {
+            out.push(n);
+        }
+        out.push(old);
+    }
+    out.extend(new);
+    out
+}
+
+/// Average ranks of `x` from its [`sorted_keys`].
+fn ranks_of_sorted(x: &[f64], idx: &[(i64, u32)]) -> Vec<f64> {
     let mut r = vec![0.0; x.len()];
     let mut i = 0;
     while i < idx.len() {
@@ -544,16 +615,27 @@ mod tests {
         let zeros: Vec<Vec<u32>> = lens.iter().map(|&n| vec![0; n]).collect();
         let nothing: Vec<Vec<f64>> = lens.iter().map(|&n| vec![0.0; n]).collect();
         let mut cache = None;
-        for round in 0..5 {
-            let c: Vec<Vec<f64>> = g
-                .iter()
-                .map(|g| g.iter().map(|v| v + 0.3 * next() - 0.15).collect())
-                .collect();
-            // Rounds 0 and 1 rank episodes 0..5; rounds 2 and 3 the same frames in another
-            // order (other ids), round 4 all but episode 1.
+        let mut c: Vec<Vec<f64>> = Vec::new();
+        for round in 0..9 {
+            if round % 3 == 0 {
+                c = g
+                    .iter()
+                    .map(|g| g.iter().map(|v| v + 0.3 * next() - 0.15).collect())
+                    .collect();
+            } else {
+                // A write's few changed frames: a new value, a tie with another frame, and
+                // a zero whose sign flips (±0 tie, but sort apart).
+                c[3][round] = next();
+                c[1][4] = c[0][2];
+                c[4][5] = if round % 2 == 0 { 0.0 } else { -0.0 };
+                c[2][0] = 0.0;
+            }
+            // Rounds 0–1 rank episodes 0..3 and round 2 all five (the task grew); rounds 3–5
+            // the same frames in another order (other ids), rounds 6–8 all but episode 1.
             let chosen: Vec<usize> = match round {
-                0 | 1 => (0..lens.len()).collect(),
-                2 | 3 => (0..lens.len()).rev().collect(),
+                0 | 1 => (0..3).collect(),
+                2 => (0..lens.len()).collect(),
+                3..=5 => (0..lens.len()).rev().collect(),
                 _ => (0..lens.len()).filter(|&e| e != 1).collect(),
             };
             let views: Vec<EpisodeView<'_>> = chosen
@@ -573,6 +655,32 @@ mod tests {
             let got = global_spearmans_with(&refs, &ids, &mut cache);
             assert_eq!(got, global_spearmans(&refs), "round {round}");
             assert!(got.corrected.is_some() && got.time.is_some());
+        }
+    }
+
+    proptest::proptest! {
+        /// Re-sorting the changed positions alone and merging them in gives the full sort,
+        /// ties and ±0 included.
+        #[test]
+        fn resorted_keys_are_the_sorted_keys(
+            prev in proptest::collection::vec(-3i8..4, 1..60),
+            changes in proptest::collection::vec((0usize..60, -3i8..4), 0..12),
+        ) {
+            // Small integers (and −0 for 0) so that ties are common.
+            let value = |v: i8| if v == 0 { -0.0 } else { f64::from(v) / 2.0 };
+            let prev: Vec<f64> = prev.into_iter().map(value).collect();
+            let mut x = prev.clone();
+            for (k, v) in changes {
+                let k = k % x.len();
+                x[k] = if v == 3 { 0.0 } else { value(v) };
+            }
+            let got = resorted_keys(&x, &prev, &sorted_keys(&prev));
+            proptest::prop_assert_eq!(&got, &sorted_keys(&x));
+            proptest::prop_assert_eq!(ranks_of_sorted(&x, &got), ranks(&x));
+            // And with values added after the old ones.
+            let short = &prev[..prev.len() - prev.len() / 4];
+            let got = resorted_keys(&x, short, &sorted_keys(short));
+            proptest::prop_assert_eq!(&got, &sorted_keys(&x));
         }
     }
 
