@@ -21,7 +21,7 @@
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::sync::atomic::{AtomicI64, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc, Mutex, OnceLock, RwLock};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use rayon::prelude::*;
 use serde::Serialize;
@@ -693,9 +693,12 @@ fn publish_snapshot(shared: &Shared, snap: Arc<Snapshot>, keep: usize) {
     };
     v.latest = Arc::clone(&snap);
     v.kept.push_back(snap);
-    while v.kept.len() > keep.max(1) {
-        v.kept.pop_front();
-    }
+    let excess = v.kept.len().saturating_sub(keep.max(1));
+    let dropped: Vec<Arc<Snapshot>> = v.kept.drain(..excess).collect();
+    // Readers wait on the lock: the versions that fall out (a map of every episode's
+    // labels each, at 10^4 episodes) are freed after it is released.
+    drop(v);
+    drop(dropped);
 }
 
 impl CorpusHandle {
@@ -1527,6 +1530,8 @@ impl Writer {
 
     /// [`Self::publish`], on the current thread.
     fn publish_here(&mut self, touched: &HashSet<String>) -> Result<(), CorpusError> {
+        let t0 = Instant::now();
+        let mut stats_took = Duration::ZERO;
         let prev = self.latest();
         let mut tasks = prev.tasks.clone();
         for name in touched {
@@ -1548,16 +1553,19 @@ impl Writer {
                     {
                         ix.switch_frames = Some(switch_frames);
                     }
+                    let t = Instant::now();
                     if let Ok(json) = serde_json::to_string(&snap.stats) {
                         // Derived data: a failure here loses one history row, not an episode.
                         if let Err(e) = self.store.record_stats(name, self.version, &json) {
                             tracing::warn!(task = %name, "stats history not recorded: {e}");
                         }
                     }
+                    stats_took += t.elapsed();
                     tasks.insert(name.clone(), Arc::new(snap));
                 }
             }
         }
+        let t_tasks = t0.elapsed();
         let order: Vec<Arc<EpisodeInfo>> = self.infos.values().cloned().collect();
         let episodes: HashMap<String, Arc<EpisodeInfo>> = order
             .iter()
@@ -1570,7 +1578,16 @@ impl Writer {
             episodes: Arc::new(episodes),
             order: Arc::new(order),
         });
+        let t_snapshot = t0.elapsed();
         publish_snapshot(&self.shared, snap, self.opts.keep_versions);
+        tracing::debug!(
+            version = self.version,
+            tasks_ms = t_tasks.as_secs_f64() * 1e3,
+            stats_history_ms = stats_took.as_secs_f64() * 1e3,
+            episodes_ms = (t_snapshot - t_tasks).as_secs_f64() * 1e3,
+            swap_ms = (t0.elapsed() - t_snapshot).as_secs_f64() * 1e3,
+            "published"
+        );
         Ok(())
     }
 
