@@ -72,15 +72,17 @@ pub struct Selection {
 }
 
 /// Frames kept on each side of the threshold in a [`Bracket`]. A write moves the threshold
-/// by at most as many ranks as it adds or changes frames near it; 4,096 on each side cover
-/// the writes of a 10^4-episode task (bench/RESULTS.md), and a write that moves it further
-/// costs one full selection.
+/// by at most as many ranks as it adds or changes frames near it; a write that moves it
+/// further costs one full selection. With 4,096 on each side, 3–12% of the writes of a task
+/// of 3,000–10^4 episodes did (bench/RESULTS.md, session 20); 16,384 cut them to a third
+/// but made the common selection slower by more than that saved.
 const BRACKET_SIDE: usize = 4096;
 
 /// [`positive_labels`] of a task selected before, as what changed: for each episode, its
 /// new labels, or `None` where they are the ones it has. `last` is what the previous
 /// selection left (`None`: select afresh, every episode `Some`), and is left for the next
-/// one; `changed[e]` says that episode `e` is new or its advantages changed since then.
+/// one; `changed[e]` says that episode `e` is new or its advantages changed since then (an
+/// episode past the end of `changed` counts as changed).
 /// The caller keeps, for every episode not changed, the labels the selections gave it.
 ///
 /// The threshold is the `count`-th largest key. With the last bracket `[lo, hi]`, one pass
@@ -143,8 +145,8 @@ fn select_update(
             let (lo, hi) = (kth.min(sel.kth), kth.max(sel.kth));
             let mut redo = changed.to_vec();
             for &(k, e) in &inside {
-                if (lo..=hi).contains(&k) {
-                    redo[e as usize] = true;
+                if let Some(r) = redo.get_mut(e as usize).filter(|_| (lo..=hi).contains(&k)) {
+                    *r = true;
                 }
             }
             (kth, above, bracket_at(&mut keys, at, side), Some(redo))
@@ -173,7 +175,11 @@ fn select_update(
         .iter()
         .enumerate()
         .map(|(e, r)| {
-            if redo.as_ref().is_some_and(|redo| !redo[e]) {
+            // An episode `changed` does not cover is relabelled, as if it had changed.
+            if redo
+                .as_ref()
+                .is_some_and(|redo| redo.get(e) == Some(&false))
+            {
                 return None;
             }
             let labels = r
