@@ -322,6 +322,35 @@ mod tests {
         }
     }
 
+    /// Episodes past the end of the caller's flags are relabelled, as changed ones are.
+    #[test]
+    fn episodes_the_flags_do_not_cover_are_relabelled() {
+        let eps: Vec<Vec<f64>> = (0..12)
+            .map(|e| (0..5).map(|k| f64::from(e * 5 + k) / 7.0).collect())
+            .collect();
+        let refs: Vec<&[f64]> = eps.iter().map(|e| &e[..]).collect();
+        let mut last = None;
+        let mut held: Vec<Vec<bool>> = select_update(&refs, &[], 0.3, &mut last, 4)
+            .0
+            .into_iter()
+            .map(Option::unwrap_or_default)
+            .collect();
+        assert_eq!(held, positive_by_sort(&refs, 0.3));
+        // The last episode moves to the top; the flags cover only the first ten.
+        let mut eps = eps;
+        eps[11] = vec![9.0; 5];
+        let refs: Vec<&[f64]> = eps.iter().map(|e| &e[..]).collect();
+        let (got, hit) = select_update(&refs, &[false; 10], 0.3, &mut last, 4);
+        assert!(hit);
+        assert!(got[11].is_some());
+        for (h, g) in held.iter_mut().zip(got) {
+            if let Some(g) = g {
+                *h = g;
+            }
+        }
+        assert_eq!(held, positive_by_sort(&refs, 0.3));
+    }
+
     #[test]
     fn positive_count_guards_float_products() {
         assert_eq!(positive_count(15, 0.2), 3);

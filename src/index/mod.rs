@@ -215,12 +215,8 @@ impl IndexParams {
     /// the writes to come (so a checkpoint made before them, or with other values, is still
     /// loaded rather than rebuilt from the store).
     pub fn same_state(&self, other: &IndexParams) -> bool {
-        *self
-            == IndexParams {
-                far_neighbours: self.far_neighbours,
-                near_radius: self.near_radius,
-                ..*other
-            }
+        // What a state file holds is what a checkpoint must match.
+        persist::FileParams::from(*self) == persist::FileParams::from(*other)
     }
 
     fn bands(&self) -> usize {

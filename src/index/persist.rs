@@ -71,7 +71,7 @@ pub struct BandFile {
 /// since (`far_neighbours`, `near_radius`) only steer the searches of writes to come: they
 /// are not stored, and a loaded index takes them from the running configuration
 /// ([`TaskIndex::set_search`]).
-#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct FileParams {
     band_width: f64,
     proj_dim: usize,
