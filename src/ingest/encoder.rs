@@ -403,6 +403,11 @@ impl Encoder {
         })
     }
 
+    /// The model file it was loaded from.
+    pub fn model_path(&self) -> &Path {
+        &self.model
+    }
+
     /// Height and width the model is fed.
     pub fn input_size(&self) -> (u32, u32) {
         (self.height, self.width)

@@ -4,6 +4,9 @@
 //!   at run time, with its preprocessing; shared by reference across requests.
 //! - [`mcap`]: reads an MCAP recording (memory-mapped) into an [`EpisodeRecord`]: picks the
 //!   camera or embedding topic, subsamples to a frame rate, decodes and embeds the images.
+//! - [`lerobot`]: LeRobot datasets (v2.1 and v3.0: parquet tables and MP4 videos) read into
+//!   episodes, their cameras' frames decoded and embedded.
+//! - [`video`]: frames out of MP4 files at given times, decoded by FFmpeg's libraries.
 //! - [`thumbnail`]: the small JPEG kept per stored frame of an image recording.
 //! - [`decode`]: the hand-written decoders of the few message layouts read (protobuf and JSON
 //!   `foxglove.CompressedImage`, ROS 2 CDR `sensor_msgs` images and `std_msgs` float arrays).
@@ -17,8 +20,10 @@
 pub mod bench;
 pub mod decode;
 pub mod encoder;
+pub mod lerobot;
 pub mod mcap;
 pub mod thumbnail;
+pub mod video;
 
 use std::path::PathBuf;
 
