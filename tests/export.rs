@@ -155,10 +155,11 @@ fn lerobot_sidecar_reads_back_in_pyarrow_with_the_served_labels() {
         ("index", "int64"),
         ("episode_index", "int64"),
         ("frame_index", "int64"),
-        ("progress", "double"),
+        ("progress_sparse", "double"),
         ("progress_time", "double"),
         ("advantage", "double"),
         ("advantage_positive", "bool"),
+        ("measured", "bool"),
     ];
     assert_eq!(
         schema,
@@ -170,7 +171,9 @@ fn lerobot_sidecar_reads_back_in_pyarrow_with_the_served_labels() {
     let md = &file["metadata"];
     assert_eq!(md["urvc.version"], env!("CARGO_PKG_VERSION"));
     assert_eq!(md["urvc.corpus_version"], version.to_string());
-    assert_eq!(md["urvc.format"], "lerobot-progress-sidecar");
+    assert_eq!(md["urvc.format"], "lerobot-frame-signals");
+    assert_eq!(md["lerobot.reward_scoring.format"], "lerobot.frame_signals");
+    assert_eq!(md["lerobot.reward_scoring.schema_version"], "1");
     assert_eq!(md["urvc.engine"], "exact");
     assert_eq!(
         file["created_by"],
@@ -205,14 +208,18 @@ fn lerobot_sidecar_reads_back_in_pyarrow_with_the_served_labels() {
 
     let col = |name: &str| file["columns"][name].as_array().expect("column").clone();
     let (index, ep, fr) = (col("index"), col("episode_index"), col("frame_index"));
-    let (prog, time, adv, posv) = (
-        col("progress"),
+    let (prog, time, adv, posv, measured) = (
+        col("progress_sparse"),
         col("progress_time"),
         col("advantage"),
         col("advantage_positive"),
+        col("measured"),
     );
+    // These episodes are stored at full resolution: one row per stored frame, each
+    // measured, with its SPEC labels.
     let total: usize = served.values().map(|l| l.g.len()).sum();
-    assert_eq!(ep.len(), total, "one row per stored frame");
+    assert_eq!(ep.len(), total, "one row per frame");
+    assert!(measured.iter().all(|m| m.as_bool() == Some(true)));
     // Rows go episode by episode in episode_index order; within one, frame by frame.
     let mut row = 0;
     let mut sorted: Vec<u64> = ids.keys().copied().collect();

@@ -2,7 +2,8 @@
 //! for an export of a version no longer in memory, over the store read-only).
 //!
 //! - `GET /v1/export?format=lerobot|openpi|jsonl&task=&version=`: the files of
-//!   [`crate::export`]; openpi's directory comes as a tar.
+//!   [`crate::export`] (LeRobot and openpi at dataset resolution); openpi's directory comes
+//!   as a tar. `lerobot-dataset` copies a dataset from disk and is the command line's.
 //! - `GET /v1/episodes/{id}/frames/{k}/matches`: a frame's representative in every other
 //!   episode of its task, computed on demand by SPEC §2's exact definition.
 //! - `GET /v1/ui/overview`, `GET /v1/ui/episodes?task=`: what the dashboard shows at a glance
@@ -158,11 +159,20 @@ impl From<ExportError> for ApiError {
             ExportError::VersionUnreachable { .. } => (StatusCode::GONE, "version_gone"),
             ExportError::UnknownTask(_) => (StatusCode::NOT_FOUND, "unknown_task"),
             ExportError::UnknownFormat(_) => (StatusCode::BAD_REQUEST, "bad_query"),
-            ExportError::EpisodeMap(_) | ExportError::DuplicateEpisodeIndex { .. } => {
+            ExportError::NeedsDataset => (StatusCode::BAD_REQUEST, "needs_dataset"),
+            ExportError::EpisodeMap(_)
+            | ExportError::DuplicateEpisodeIndex { .. }
+            | ExportError::OverlappingIndex { .. }
+            | ExportError::IndexOutOfRange { .. } => {
                 (StatusCode::UNPROCESSABLE_ENTITY, "bad_episode_index")
             }
+            ExportError::TooManyRows { .. } => (StatusCode::UNPROCESSABLE_ENTITY, "too_many_rows"),
             ExportError::NoParams { .. } => (StatusCode::CONFLICT, "no_params"),
-            ExportError::Store { .. } | ExportError::Parquet(_) => {
+            ExportError::NotInDataset { .. }
+            | ExportError::LengthMismatch { .. }
+            | ExportError::Unlabelled { .. }
+            | ExportError::Dataset(_) => (StatusCode::UNPROCESSABLE_ENTITY, "bad_dataset"),
+            ExportError::Store { .. } | ExportError::Parquet(_) | ExportError::Io { .. } => {
                 (StatusCode::INTERNAL_SERVER_ERROR, "export_failed")
             }
         };
@@ -193,6 +203,9 @@ async fn get_export(State(s): Shared, q: QueryResult<ExportQuery>) -> Result<Res
             ApiError::bad_query("`format` is required: /v1/export?format=lerobot|openpi|jsonl")
         })?
         .parse()?;
+    if format == Format::LerobotDataset {
+        return Err(ExportError::NeedsDataset.into());
+    }
     let latest = s.corpus.latest();
     // An export is the store's recompute (exact, or the deterministic batch hnsw engine), so
     // that a version gives the same file whenever it is asked for; the exact engine's served
@@ -264,7 +277,9 @@ async fn get_export(State(s): Shared, q: QueryResult<ExportQuery>) -> Result<Res
             "application/vnd.apache.parquet",
             format!("urvc-progress-v{version}.parquet"),
         ),
-        Format::Openpi => ("application/x-tar", format!("urvc-openpi-v{version}.tar")),
+        Format::Openpi | Format::LerobotDataset => {
+            ("application/x-tar", format!("urvc-openpi-v{version}.tar"))
+        }
         Format::Jsonl => (
             "application/x-ndjson",
             format!("urvc-labels-v{version}.jsonl"),

@@ -4,9 +4,14 @@
 //!   corrected again by the engine its stats recorded (exact, or hnsw with the recorded graph
 //!   settings; both deterministic), so an export of version `V` is the same bytes whenever it
 //!   is made, however many ingests came after.
-//! - [`lerobot`]: the LeRobot progress sidecar (one parquet file).
+//! - [`resolution`]: labels for every frame of the recording an episode stands for (SPEC §4
+//!   "Labels at dataset resolution"), which the LeRobot and openpi forms are written at.
+//! - [`lerobot`]: the LeRobot progress sidecar (one parquet file in LeRobot's frame-signal
+//!   format, with the column RA-BC reads).
 //! - [`openpi`]: the openpi / χ0 prompt form (`meta/tasks.jsonl` + per-episode `task_index`
 //!   parquet in LeRobot's layout).
+//! - [`dataset`]: a relabelled copy of the user's LeRobot dataset (v2.1 or v3.0) whose tasks
+//!   are χ0's advantage prompts and whose frames carry the matching `task_index`.
 //! - JSON Lines of the SPEC labels (here).
 //!
 //! An export is a list of files (relative path, bytes) built in memory from an
@@ -14,9 +19,11 @@
 //! with the one file or a tar of the directory. Nothing here depends on time, threads or
 //! hash-map order: every byte is a function of the corpus version and the parameters.
 
+pub mod dataset;
 pub mod lerobot;
 pub mod openpi;
 pub mod pinned;
+pub mod resolution;
 
 use std::collections::{BTreeMap, HashMap};
 
@@ -36,8 +43,41 @@ pub enum ExportError {
     },
     #[error("no episode of task {0:?} is stored at this corpus version")]
     UnknownTask(String),
-    #[error("unknown export format {0:?}: expected lerobot, openpi or jsonl")]
+    #[error("unknown export format {0:?}: expected lerobot, lerobot-dataset, openpi or jsonl")]
     UnknownFormat(String),
+    #[error("the lerobot-dataset export copies a LeRobot dataset from disk: run `urvc export --format lerobot-dataset --dataset DIR --output NEWDIR` where the dataset is")]
+    NeedsDataset,
+    #[error("a dataset-resolution export of these episodes needs {rows} rows, more than the {max} one export holds; the longest episode, {largest:?}, claims {largest_frames} frames (num_frames)")]
+    TooManyRows {
+        rows: u64,
+        max: u64,
+        largest: String,
+        largest_frames: u64,
+    },
+    #[error("episode {second:?} starts at dataset index {second_from}, inside episode {first:?} (indices {}..{}); fix their meta.dataset_from_index or the --episode-map", first_range.0, first_range.1)]
+    OverlappingIndex {
+        first: String,
+        first_range: (u64, u64),
+        second: String,
+        second_from: u64,
+    },
+    #[error("episode {episode:?}: its episode_index or dataset index does not fit LeRobot's int64 columns")]
+    IndexOutOfRange { episode: String },
+    #[error("episode {id:?} is labelled as LeRobot episode {episode_index}, which the dataset does not have; export only this dataset's episodes (--task) or fix their meta.episode_index (--episode-map)")]
+    NotInDataset { id: String, episode_index: u64 },
+    #[error("episode {id:?} (LeRobot episode {episode_index}) was stored with {stored} frames but the dataset's episode has {dataset}: it was imported from another dataset or another version of it")]
+    LengthMismatch {
+        id: String,
+        episode_index: u64,
+        stored: u64,
+        dataset: u64,
+    },
+    #[error("{} dataset episode(s) have no labels in the store: {}{}; import them first (urvc import lerobot), or export a dataset without them", missing.len(), missing.iter().take(20).map(u64::to_string).collect::<Vec<_>>().join(", "), if missing.len() > 20 { ", …" } else { "" })]
+    Unlabelled { missing: Vec<u64> },
+    #[error("{path}: {message}")]
+    Io { path: String, message: String },
+    #[error(transparent)]
+    Dataset(#[from] crate::ingest::lerobot::LerobotError),
     #[error("episode map: {0}")]
     EpisodeMap(String),
     #[error("episode_index {index} is given to both {first:?} and {second:?}; fix their meta.episode_index or the --episode-map")]
@@ -57,8 +97,10 @@ pub enum ExportError {
 /// The export formats.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Format {
-    /// LeRobot progress sidecar: one parquet file.
+    /// LeRobot progress sidecar: one parquet file in the frame-signal format.
     Lerobot,
+    /// A relabelled copy of a LeRobot dataset (command line only: it reads the dataset).
+    LerobotDataset,
     /// openpi / χ0 prompt form: a directory (`meta/tasks.jsonl`, `data/chunk-*/episode_*.parquet`).
     Openpi,
     /// The SPEC labels, one JSON object per episode.
@@ -70,6 +112,7 @@ impl std::str::FromStr for Format {
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "lerobot" => Ok(Format::Lerobot),
+            "lerobot-dataset" => Ok(Format::LerobotDataset),
             "openpi" => Ok(Format::Openpi),
             "jsonl" => Ok(Format::Jsonl),
             other => Err(ExportError::UnknownFormat(other.to_string())),
@@ -80,7 +123,7 @@ impl std::str::FromStr for Format {
 impl Format {
     /// Whether the export is a directory of files rather than one file.
     pub fn is_directory(self) -> bool {
-        self == Format::Openpi
+        matches!(self, Format::Openpi | Format::LerobotDataset)
     }
 }
 
@@ -315,6 +358,7 @@ pub fn render(
             let places = lerobot_places(corpus, map)?;
             openpi::files(corpus, &places)
         }
+        Format::LerobotDataset => Err(ExportError::NeedsDataset),
     }
 }
 

@@ -7,7 +7,8 @@
 //!   Python's `json.dumps` writes them (`", "` and `": "` separators, non-ASCII escaped);
 //! - `data/chunk-{episode_index / 1000:03}/episode_{episode_index:06}.parquet` (LeRobot
 //!   v2.1's layout) with `index`, `episode_index`, `frame_index` (int64) and `task_index`
-//!   (int32, as χ0 writes it), one row per stored frame;
+//!   (int32, as χ0 writes it), one row per dataset frame ([`super::resolution`]: the positive
+//!   split of every frame of the recording, not only of the embedded ones);
 //! - `meta/urvc_export.json`: the corpus version, the parameters and the episode ids.
 //!
 //! openpi's `prompt_from_task` maps each frame's `task_index` to its `tasks.jsonl` line, so
@@ -16,14 +17,15 @@
 
 use std::collections::HashMap;
 
-use super::lerobot::{common_metadata, write_parquet, Column};
+use super::lerobot::{common_metadata, in_dataset_order, write_parquet, Column};
+use super::resolution::dense_labels;
 use super::{ExportCorpus, ExportError, ExportFile, LerobotPlace};
 
 /// LeRobot v2.1's episodes per data chunk.
 const CHUNK_SIZE: u64 = 1000;
 
 /// A string as Python's `json.dumps` (ensure_ascii) writes it.
-fn py_json_string(s: &str) -> String {
+pub(crate) fn py_json_string(s: &str) -> String {
     let mut out = String::with_capacity(s.len() + 2);
     out.push('"');
     for c in s.chars() {
@@ -80,35 +82,30 @@ pub fn files(
         .map(|(i, t)| (t.as_str(), i))
         .collect();
     let meta = common_metadata(corpus, "openpi-task-index", places);
-    let mut eps: Vec<(LerobotPlace, usize, &super::ExportEpisode)> = corpus
-        .episodes_in_order()
-        .into_iter()
-        .filter_map(|(t, e)| Some((*places.get(&e.labels.episode_id)?, *task_no.get(t)?, e)))
-        .collect();
-    eps.sort_by_key(|(p, _, _)| p.episode_index);
+    let eps = in_dataset_order(corpus, places)?;
+    let dense = dense_labels(corpus)?;
     let mut out: Vec<ExportFile> = vec![("meta/tasks.jsonl".into(), tasks_jsonl(corpus))];
     let mut ids = serde_json::Map::new();
-    for (p, t, e) in &eps {
+    for (p, e) in &eps {
         let l = &e.labels;
-        let index: Vec<i64> = l
-            .frame_index
-            .iter()
-            .map(|&f| (p.from_index + f) as i64)
-            .collect();
+        let (Some(t), Some(d)) = (task_no.get(l.task.as_str()), dense.get(&l.episode_id)) else {
+            continue;
+        };
+        let n = d.len();
         let parquet = write_parquet(
             &[
-                ("index", Column::I64(index)),
+                (
+                    "index",
+                    Column::I64((0..n as u64).map(|k| (p.from_index + k) as i64).collect()),
+                ),
                 (
                     "episode_index",
-                    Column::I64(vec![p.episode_index as i64; l.g.len()]),
+                    Column::I64(vec![p.episode_index as i64; n]),
                 ),
-                (
-                    "frame_index",
-                    Column::I64(l.frame_index.iter().map(|&f| f as i64).collect()),
-                ),
+                ("frame_index", Column::I64((0..n as i64).collect())),
                 (
                     "task_index",
-                    Column::I32(l.positive.iter().map(|&pos| task_index(*t, pos)).collect()),
+                    Column::I32(d.positive.iter().map(|&pos| task_index(*t, pos)).collect()),
                 ),
             ],
             meta.clone(),
