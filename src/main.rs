@@ -16,6 +16,8 @@ use urvc::correct::{correct_corpus, CorrectError, RunOptions};
 use urvc::model::{read_jsonl, Episode, Params, ReadError};
 use urvc::synth::{generate, SynthConfig};
 
+mod cli;
+
 /// mimalloc rather than glibc's malloc: the writer allocates per-pair results on its matching
 /// threads and frees them on its own. In session 6 `urvc bench scale --episodes 1000` peaked
 /// at 1,602 MiB with glibc, 1,423 MiB with `MALLOC_ARENA_MAX=2`, 1,098 MiB with mimalloc.
@@ -161,11 +163,25 @@ enum Command {
         #[arg(long)]
         threads: Option<usize>,
     },
+    /// Import a dataset in another format: each of its episodes embedded and stored.
+    Import {
+        #[command(subcommand)]
+        which: ImportCommand,
+    },
     /// Benchmarks; each reports its speed as a ratio against a baseline in the same run.
     Bench {
         #[command(subcommand)]
         which: BenchCommand,
     },
+}
+
+#[derive(Subcommand)]
+enum ImportCommand {
+    /// A LeRobot dataset (v3.0 or v2.1): each episode's camera frames decoded at its
+    /// timestamps, subsampled, embedded by the ONNX encoder, and stored as one urvc episode
+    /// (meta.episode_index and meta.dataset_from_index kept), into a data directory or a
+    /// running service. Run again after an interruption: stored episodes are skipped.
+    Lerobot(cli::import::ImportLerobotArgs),
 }
 
 #[derive(Subcommand)]
@@ -781,6 +797,9 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Export(a) => export(a),
+        Command::Import {
+            which: ImportCommand::Lerobot(a),
+        } => cli::import::run(a),
         Command::Audit(a) => {
             let flags = urvc::config::Overrides {
                 data_dir: a.data_dir,
@@ -1383,14 +1402,20 @@ struct ExportArgs {
     /// The service's data directory (read-only; a running `urvc serve` may be using it).
     #[arg(long)]
     data_dir: PathBuf,
-    /// `lerobot`: a progress sidecar parquet file; `openpi`: a directory with
+    /// `lerobot`: a progress sidecar parquet file in LeRobot's frame-signal format, one row
+    /// per dataset frame (RA-BC reads its progress_sparse); `lerobot-dataset`: a copy of
+    /// --dataset whose tasks are χ0's advantage prompts; `openpi`: a directory with
     /// `meta/tasks.jsonl` and per-episode `task_index` parquet (χ0's layout); `jsonl`: the
     /// SPEC labels, one episode per line.
     #[arg(long, value_enum)]
     format: ExportFormat,
-    /// Where to write: a file (`-` for stdout) for lerobot and jsonl, a new directory for openpi.
+    /// Where to write: a file (`-` for stdout) for lerobot and jsonl, a new directory for
+    /// openpi and lerobot-dataset.
     #[arg(long, short)]
     output: PathBuf,
+    /// The LeRobot dataset to copy (lerobot-dataset only; read, never written).
+    #[arg(long)]
+    dataset: Option<PathBuf>,
     /// Only this task (default: every task).
     #[arg(long)]
     task: Option<String>,
@@ -1412,6 +1437,7 @@ struct ExportArgs {
 #[derive(Clone, Copy, ValueEnum)]
 enum ExportFormat {
     Lerobot,
+    LerobotDataset,
     Openpi,
     Jsonl,
 }
@@ -1420,14 +1446,30 @@ fn export(a: ExportArgs) -> Result<()> {
     use urvc::export::{render, EpisodeMap, ExportError, Format};
     let format = match a.format {
         ExportFormat::Lerobot => Format::Lerobot,
+        ExportFormat::LerobotDataset => Format::LerobotDataset,
         ExportFormat::Openpi => Format::Openpi,
         ExportFormat::Jsonl => Format::Jsonl,
     };
     let bad = |e: ExportError| -> anyhow::Error {
         match e {
-            ExportError::Parquet(_) => anyhow::Error::new(e),
+            ExportError::Parquet(_) | ExportError::Io { .. } => anyhow::Error::new(e),
             other => BadInput(other.to_string()).into(),
         }
+    };
+    let dataset = match (format, &a.dataset) {
+        (Format::LerobotDataset, Some(d)) => {
+            Some(urvc::ingest::lerobot::Dataset::open(d).map_err(|e| BadInput(e.to_string()))?)
+        }
+        (Format::LerobotDataset, None) => {
+            return Err(BadInput(
+                "--format lerobot-dataset copies a dataset: pass --dataset DIR (the LeRobot dataset the episodes were imported from)".into(),
+            )
+            .into())
+        }
+        (_, Some(_)) => {
+            return Err(BadInput("--dataset is for --format lerobot-dataset only".into()).into())
+        }
+        (_, None) => None,
     };
     let map = match &a.episode_map {
         None => None,
@@ -1450,6 +1492,28 @@ fn export(a: ExportArgs) -> Result<()> {
     let corpus = store
         .corpus_at(a.version, a.task.as_deref(), threads)
         .map_err(bad)?;
+    if let Some(ds) = &dataset {
+        let places = urvc::export::lerobot_places(&corpus, map.as_ref()).map_err(bad)?;
+        let summary =
+            urvc::export::dataset::relabel(&corpus, &places, ds, &a.output).map_err(bad)?;
+        eprintln!(
+            "urvc: wrote {} (corpus version {}): {} episodes, {} frames, {} positive; {} tasks; {} files rewritten, {} linked{}",
+            a.output.display(),
+            corpus.corpus_version,
+            summary.episodes,
+            summary.frames,
+            summary.positive_frames,
+            summary.tasks,
+            summary.rewritten,
+            summary.linked + summary.symlinked,
+            if summary.symlinked > 0 {
+                format!(" ({} as symlinks: another file system)", summary.symlinked)
+            } else {
+                String::new()
+            }
+        );
+        return Ok(());
+    }
     let files = render(&corpus, format, map.as_ref()).map_err(bad)?;
     if !format.is_directory() {
         let bytes = files.into_iter().next().map(|f| f.1).unwrap_or_default();

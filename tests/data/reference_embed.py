@@ -20,6 +20,37 @@ import onnxruntime as ort
 from PIL import Image
 
 
+RESAMPLE = {"bilinear": Image.BILINEAR, "bicubic": Image.BICUBIC}
+
+
+def model_size(sess, size):
+    """The model's H, W when it fixes them, else `size` square."""
+    dims = sess.get_inputs()[0].shape
+    h = dims[2] if isinstance(dims[2], int) else size
+    w = dims[3] if isinstance(dims[3], int) else size
+    return h, w
+
+
+def preprocess(rgb, h, w, resample):
+    """One H x W x 3 RGB array (uint8 or float) to the CHW float32 input of the model."""
+    rgb = np.asarray(rgb, dtype=np.float32)
+    planes = [
+        np.asarray(Image.fromarray(np.ascontiguousarray(rgb[:, :, c])).resize((w, h), resample),
+                   dtype=np.float32)
+        for c in range(3)
+    ]
+    x = np.stack(planes) * np.float32(1.0 / 255.0)
+    return (x - np.float32(0.5)) / np.float32(0.5)
+
+
+def embed(sess, pixels, output=None):
+    """L2-normalised float64 embeddings of a batch of preprocessed images."""
+    out_name = output or sess.get_outputs()[0].name
+    (emb,) = sess.run([out_name], {sess.get_inputs()[0].name: np.stack(pixels).astype(np.float32)})
+    emb = emb.reshape(emb.shape[0], -1).astype(np.float64)
+    return emb / np.linalg.norm(emb, axis=1, keepdims=True)
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--model", required=True)
@@ -30,28 +61,9 @@ def main():
     a = p.parse_args()
 
     sess = ort.InferenceSession(a.model, providers=["CPUExecutionProvider"])
-    inp = sess.get_inputs()[0]
-    dims = inp.shape
-    h = dims[2] if isinstance(dims[2], int) else a.size
-    w = dims[3] if isinstance(dims[3], int) else a.size
-    resample = {"bilinear": Image.BILINEAR, "bicubic": Image.BICUBIC}[a.filter]
-
-    batch = []
-    for path in a.images:
-        rgb = np.asarray(Image.open(path).convert("RGB"), dtype=np.float32)
-        planes = [
-            np.asarray(Image.fromarray(np.ascontiguousarray(rgb[:, :, c])).resize((w, h), resample),
-                       dtype=np.float32)
-            for c in range(3)
-        ]
-        x = np.stack(planes) * np.float32(1.0 / 255.0)
-        batch.append((x - np.float32(0.5)) / np.float32(0.5))
-    pixels = np.stack(batch).astype(np.float32)
-
-    out_name = a.output or sess.get_outputs()[0].name
-    (emb,) = sess.run([out_name], {inp.name: pixels})
-    emb = emb.reshape(emb.shape[0], -1).astype(np.float64)
-    emb /= np.linalg.norm(emb, axis=1, keepdims=True)
+    h, w = model_size(sess, a.size)
+    batch = [preprocess(Image.open(path).convert("RGB"), h, w, RESAMPLE[a.filter]) for path in a.images]
+    emb = embed(sess, batch, a.output)
     print(json.dumps({"size": [h, w], "embeddings": emb.tolist()}))
 
 

@@ -1,0 +1,3 @@
+//! The command line's commands that have a file of their own.
+
+pub mod import;
