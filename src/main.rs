@@ -293,6 +293,37 @@ enum BenchCommand {
         #[arg(long, default_value_t = 2)]
         threads: usize,
     },
+    /// A LeRobot dataset's frames decoded and embedded by the import pipeline, against Python
+    /// (PyAV decode + onnxruntime, same model, same frames) in the same run: images/s as a
+    /// ratio, the decode share, and how busy the cores were.
+    Import {
+        /// The dataset; default a v3.0 one with one AV1 camera, written for the run.
+        #[arg(long)]
+        dataset: Option<PathBuf>,
+        #[arg(long, default_value_t = 8)]
+        episodes: usize,
+        /// Frames per episode of the written dataset (at 30 fps).
+        #[arg(long, default_value_t = 150)]
+        length: usize,
+        #[arg(long, default_value_t = 640)]
+        width: u32,
+        #[arg(long, default_value_t = 480)]
+        height: u32,
+        /// Frames embedded per second of each episode (0: all).
+        #[arg(long, default_value_t = 5.0)]
+        fps: f64,
+        /// The model; default a ViT-shaped one with random weights (bench/embed/).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        #[arg(long, env = "ORT_DYLIB_PATH")]
+        ort_lib: Option<PathBuf>,
+        #[arg(long, default_value_t = 16)]
+        batch_size: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+    },
     /// The service over loopback: POST→labels-updated latency at growing corpus sizes, and
     /// GET labels throughput and p99 at many connections.
     Serve(urvc::bench_serve::BenchServeArgs),
@@ -966,6 +997,48 @@ fn run(cli: Cli) -> Result<()> {
                 r.urvc_model_images_per_s, r.python_model_images_per_s, r.model_ratio,
                 r.urvc_end_to_end_images_per_s, r.python_end_to_end_images_per_s, r.end_to_end_ratio,
                 100.0 * r.decode_resize_share
+            );
+            Ok(())
+        }
+        Command::Bench {
+            which:
+                BenchCommand::Import {
+                    dataset,
+                    episodes,
+                    length,
+                    width,
+                    height,
+                    fps,
+                    model,
+                    ort_lib,
+                    batch_size,
+                    threads,
+                    repeats,
+                },
+        } => {
+            let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+            let cfg = urvc::ingest::bench::ImportBenchConfig {
+                dataset,
+                episodes,
+                length,
+                width,
+                height,
+                fps,
+                model,
+                ort_lib,
+                batch_size,
+                threads,
+                repeats,
+                embed_scripts: root.join("bench/embed"),
+                peer_scripts: root.join("tests/data"),
+            };
+            let r = urvc::ingest::bench::bench_import(&cfg).map_err(BadInput)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
+            eprintln!(
+                "{} images from {} episodes: urvc {:.1} images/s vs Python (PyAV + onnxruntime) {:.1}: ratio {:.2}; decode + preprocess {:.0}% of urvc's work ({:.0} images/s alone), {:.0}% of Python's; {:.2} cores busy",
+                r.images, r.episodes, r.urvc_images_per_s, r.python_images_per_s, r.ratio,
+                100.0 * r.urvc_decode_share, r.urvc_decode_images_per_s,
+                100.0 * r.python_decode_share, r.urvc_cores_busy
             );
             Ok(())
         }

@@ -4,6 +4,8 @@ pyarrow (and pandas for v3.0's tasks table) for the tables, PyAV's libsvtav1 (AV
 (H.264) for the videos, yuv420p, keyframe every 2 frames as LeRobot encodes.
 
     python3 tests/data/make_lerobot_fixtures.py OUT_DIR
+    python3 tests/data/make_lerobot_fixtures.py OUT_DIR --bench --episodes 8 --length 150 \
+        --width 640 --height 480 --fps 30      # one v3.0 AV1 camera, for `urvc bench import`
 
 - OUT_DIR/v30_av1: codebase_version v3.0, 10 fps, two cameras (AV1), 5 episodes of two tasks;
   episodes 0-3 share data file chunk-000/file-000 and each camera's video file-000.mp4,
@@ -15,9 +17,9 @@ The scene: a block moves across the picture as the task progresses, with a slip 
 drops and recovers) in some episodes, on a per-episode tinted background; the wrist camera
 sees the same progress as a vertical bar. Deterministic (seeded).
 """
+import argparse
 import json
 import os
-import sys
 from fractions import Fraction
 
 import av
@@ -26,6 +28,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+# The fixtures' size and rate; `--bench` changes them before anything is written.
 W, H, FPS = 96, 72, 10
 EMB_DIM = 8
 
@@ -41,13 +44,24 @@ def progress_of(length, slip, rng):
     return np.clip(p, 0.0, 1.0)
 
 
+# With --bench the background is a moving texture with grain, as a camera sees a scene, so
+# that the codec and the decoder have real work; the fixtures keep flat colours.
+TEXTURE = False
+
+
 def top_frame(p, tint):
     img = np.zeros((H, W, 3), dtype=np.uint8)
     img[:, :] = tint
     yy, xx = np.mgrid[0:H, 0:W]
+    if TEXTURE:
+        t = 6.0 * p
+        grain = ((xx * 7919) ^ (yy * 104729)) % 23
+        for c, (a, b) in enumerate([(0.031, 0.017), (0.011, 0.043), (0.023, 0.029)]):
+            img[..., c] = np.clip(128 + 100 * np.sin(xx * a + t) * np.cos(yy * b - t) + grain, 0, 255)
     img[..., 2] = (img[..., 2].astype(int) + (xx * 2) % 64).astype(np.uint8)
-    x0 = int(p * (W - 20))
-    img[20:50, x0 : x0 + 20] = (230, 40, 30)
+    bw = max(20, W // 5)
+    x0 = int(p * (W - bw))
+    img[H // 4 : H // 4 + bw, x0 : x0 + bw] = (230, 40, 30)
     return img
 
 
@@ -172,11 +186,15 @@ def write_json(path, obj):
         json.dump(obj, f, indent=4)
 
 
-def write_v30(root, rng):
-    cameras = ["observation.images.top", "observation.images.wrist"]
+def write_v30(root, rng, cameras=("observation.images.top", "observation.images.wrist"), episodes=5, files=None, length=None):
+    cameras = list(cameras)
     tasks = ["fold the towel", "stack the cups"]
-    eps = episodes_spec(5, tasks, rng)
-    files = {0: [0, 1, 2, 3], 1: [4]}  # file_index -> episodes
+    eps = episodes_spec(episodes, tasks, rng)
+    if length is not None:
+        for ep in eps:
+            ep["length"] = length
+            ep["progress"] = progress_of(length, slip=(ep["episode_index"] % 3 == 1), rng=rng)
+    files = files or {0: [0, 1, 2, 3], 1: [4]}  # file_index -> episodes
     episode_rows = []
     from_index = 0
     all_task_index = []
@@ -305,9 +323,24 @@ def write_v21(root, rng):
 
 
 def main():
-    out = sys.argv[1]
+    global W, H, FPS, TEXTURE
+    p = argparse.ArgumentParser()
+    p.add_argument("out")
+    p.add_argument("--bench", action="store_true", help="one larger v3.0 AV1 dataset, one camera")
+    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--length", type=int, default=150)
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--fps", type=int, default=30)
+    a = p.parse_args()
+    out = a.out
     os.makedirs(out, exist_ok=True)
     rng = np.random.default_rng(20261221)
+    if a.bench:
+        W, H, FPS, TEXTURE = a.width, a.height, a.fps, True
+        write_v30(out, rng, cameras=["observation.images.top"], episodes=a.episodes,
+                  files={0: list(range(a.episodes))}, length=a.length)
+        return
     eps30 = write_v30(os.path.join(out, "v30_av1"), rng)
     eps21 = write_v21(os.path.join(out, "v21_h264"), rng)
     truth = {

@@ -6,11 +6,13 @@ embedded by Python onnxruntime, preprocessed as tests/data/reference_embed.py do
         --camera KEY [--camera KEY ...] --frames FRAMES.json [--bench REPEATS] > out.json
 
 FRAMES.json maps an episode index to the frame indices to embed. A frame is found as LeRobot
-finds it (lerobot/datasets/video_utils.py, pyav backend): the video frame whose presentation
-time is nearest from_timestamp + timestamp (ties: the earlier), within 1e-4 s, converted
-with PyAV's `to_ndarray(format="rgb24")`. Each camera's embedding is L2-normalised and the
-cameras' are concatenated, then the whole is normalised. Prints
-{"episodes": {"<index>": [[...], ...]}, "decode_secs": s, "embed_secs": s, "frames": n}.
+finds it (lerobot/datasets/video_utils.py, pyav backend): seek to the key frame at or before
+the first wanted time, decode forward, take the frame whose presentation time is nearest
+from_timestamp + timestamp (ties: the earlier), within 1e-4 s, converted with PyAV's
+`to_ndarray(format="rgb24")`. Each camera's embedding is L2-normalised and the cameras' are
+concatenated, then the whole is normalised. Prints {"episodes": {"<index>": [[...], ...]},
+"decode_secs": s (decoding and preprocessing), "embed_secs": s, "total_secs": s (the whole
+loop over episodes, without start-up and model load), "frames": n}.
 """
 import argparse
 import json
@@ -62,14 +64,17 @@ def dataset_episodes(root):
 
 
 def decode_at(path, wanted, tolerance=1e-4):
-    """RGB frames of `path` nearest each wanted time (seconds)."""
+    """RGB frames of `path` nearest each wanted time (seconds, ascending)."""
     c = av.open(path)
     s = c.streams.video[0]
+    s.thread_type = "AUTO"
+    if wanted[0] > 0:
+        c.seek(int(wanted[0] / s.time_base), stream=s, backward=True, any_frame=False)
     frames, times = [], []
     for f in c.decode(s):
         times.append(float(f.pts * s.time_base))
         frames.append(f)
-        if times[-1] > max(wanted) + 1.0:
+        if times[-1] >= wanted[-1]:
             break
     out = []
     times = np.asarray(times)
@@ -104,6 +109,7 @@ def main():
     decode_secs = embed_secs = 0.0
     n = 0
     result = {}
+    loop_start = time.perf_counter()
     for e, frame_idx in sorted(wanted.items()):
         data, vids = eps[e]
         t = pq.read_table(os.path.join(a.dataset, data), columns=["episode_index", "frame_index", "timestamp"])
@@ -123,7 +129,9 @@ def main():
         joined = np.concatenate(per_cam, axis=1)
         joined /= np.linalg.norm(joined, axis=1, keepdims=True)
         result[str(e)] = joined.tolist()
-    print(json.dumps({"episodes": result, "decode_secs": decode_secs, "embed_secs": embed_secs, "frames": n}))
+    total = time.perf_counter() - loop_start
+    print(json.dumps({"episodes": result, "decode_secs": decode_secs, "embed_secs": embed_secs,
+                      "total_secs": total, "frames": n, "onnxruntime": ort.__version__}))
 
 
 if __name__ == "__main__":
