@@ -5,7 +5,13 @@
 #   docker run -p 7878:7878 -e URVC_TOKEN=change-me -v urvc-data:/data urvc
 
 # 1. Build: the README's `cargo build --release`, with the committed Cargo.lock.
+#    FFmpeg's development libraries and libclang: ffmpeg-next binds Debian's FFmpeg (LeRobot
+#    videos) and generates its bindings at build time.
 FROM rust:1-bookworm AS build
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends pkg-config libclang-dev \
+      libavcodec-dev libavformat-dev libavutil-dev libswscale-dev \
+ && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 COPY . .
 RUN cargo build --release --locked --bin urvc
@@ -17,10 +23,12 @@ RUN pip download --no-cache-dir onnxruntime==1.32.0 --no-deps --only-binary=:all
  && python -m zipfile -e /wheel/onnxruntime-*.whl /wheel/x \
  && cp /wheel/x/onnxruntime/capi/libonnxruntime.so.1.32.0 /libonnxruntime.so.1.32.0
 
-# 3. Runtime: Debian slim, a non-root user, the data directory as a volume.
+# 3. Runtime: Debian slim with FFmpeg's shared libraries, a non-root user, the data
+#    directory as a volume.
 FROM debian:bookworm-slim
 RUN apt-get update \
  && apt-get install -y --no-install-recommends ca-certificates curl \
+      libavcodec59 libavformat59 libavutil57 libswscale6 \
  && rm -rf /var/lib/apt/lists/* \
  && useradd --system --uid 10001 --home-dir /data --shell /usr/sbin/nologin urvc \
  && mkdir -p /data /etc/urvc \

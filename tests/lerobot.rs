@@ -994,3 +994,54 @@ fn the_service_exports_imported_episodes_at_dataset_resolution() {
     assert_eq!(status, 400, "{v}");
     assert_eq!(v["error"]["code"], "needs_dataset");
 }
+
+#[test]
+fn a_relabelled_copy_needs_every_episode_and_leaves_nothing_when_refused() {
+    let (Some(fx), Some(_)) = (fixtures(), ort_lib()) else {
+        return;
+    };
+    let tmp = tempfile::tempdir().expect("tmp");
+    let ds = fx.join("v21_h264");
+    let data = tmp.path().join("data");
+    assert_ok(
+        &import_into_dir(&ds, &data, &["--episodes", "0,2"]),
+        "partial import",
+    );
+    let copy = tmp.path().join("copy");
+    let out = urvc(&[
+        "export",
+        "--data-dir",
+        data.to_str().expect("p"),
+        "--format",
+        "lerobot-dataset",
+        "--dataset",
+        ds.to_str().expect("p"),
+        "--output",
+        copy.to_str().expect("p"),
+    ]);
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("2 dataset episode(s) have no labels in the store: 1, 3"),
+        "{}",
+        stderr(&out)
+    );
+    assert!(!copy.exists(), "nothing written");
+    let leftovers: Vec<_> = std::fs::read_dir(tmp.path())
+        .expect("tmp")
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(".copy"))
+        .collect();
+    assert!(leftovers.is_empty(), "no half-built copy is left behind");
+    // Without --dataset the format is refused by name.
+    let out = urvc(&[
+        "export",
+        "--data-dir",
+        data.to_str().expect("p"),
+        "--format",
+        "lerobot-dataset",
+        "--output",
+        copy.to_str().expect("p"),
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("--dataset"), "{}", stderr(&out));
+}
