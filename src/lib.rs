@@ -35,14 +35,17 @@
 //! - [`audit`]: `urvc audit`, a stored corpus's served labels against exact ones, sampled.
 //! - [`bench_scale`]: `urvc bench scale`, a corpus streamed through the write path.
 //! - [`bench_serve`]: `urvc bench serve`, a bounded loopback load generator.
-//! - [`ingest`]: images in — MCAP recordings read into episodes, camera frames embedded by an
+//! - [`ingest`]: outside data in — MCAP recordings and LeRobot datasets (parquet tables, MP4
+//!   videos decoded by FFmpeg's libraries) read into episodes, camera frames embedded by an
 //!   ONNX image encoder (SigLIP-2) through ONNX Runtime loaded at run time.
-//! - [`export`]: label exports for training pipelines (LeRobot progress sidecar parquet,
-//!   openpi / χ0 task prompts, JSON Lines) at a stated corpus version, reproducible from the
-//!   store alone.
+//! - [`export`]: label exports for training pipelines at a stated corpus version, reproducible
+//!   from the store alone, at dataset resolution (every frame of each recording): LeRobot's
+//!   frame-signal parquet (RA-BC reads it), a relabelled copy of a LeRobot dataset with χ0's
+//!   advantage prompts, openpi / χ0 task prompts, JSON Lines.
 //!
-//! The binary (`src/main.rs`) is the command line; it is the only place that prints, reads
-//! files or turns errors into exit codes.
+//! The binary (`src/main.rs`, and `src/cli/` for the commands with a file of their own) is
+//! the command line; it is the only place that prints, reads files or turns errors into exit
+//! codes.
 
 pub mod api;
 pub mod audit;
