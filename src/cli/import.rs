@@ -45,7 +45,7 @@ pub struct ImportLerobotArgs {
     #[arg(long, env = "URVC_CONFIG")]
     pub config: Option<PathBuf>,
     /// A camera (video feature key) to embed; repeat for several (their embeddings are
-    /// concatenated). Default: every video feature.
+    /// concatenated). Default: every video feature but depth maps.
     #[arg(long = "camera")]
     pub cameras: Vec<String>,
     /// Frames embedded per second of each episode: the first of each 1/F interval (0: every

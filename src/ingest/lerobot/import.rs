@@ -73,7 +73,8 @@ impl Sampling {
 #[derive(Debug, Clone)]
 pub struct ImportOptions {
     /// Video feature keys whose frames are embedded (concatenated as per-camera unit vectors,
-    /// as the MCAP path does); empty: every video feature.
+    /// as the MCAP path does); empty: every video feature but depth maps (an image encoder
+    /// is trained on colour pictures).
     pub cameras: Vec<String>,
     pub sampling: Sampling,
     /// A data-file column of precomputed embeddings, used instead of the videos.
@@ -178,12 +179,18 @@ pub fn plan_episodes(
     let cameras: Vec<String> = if opts.embedding_column.is_some() {
         Vec::new()
     } else if opts.cameras.is_empty() {
-        if dataset.video_keys.is_empty() {
+        let colour: Vec<String> = dataset
+            .video_keys
+            .iter()
+            .filter(|k| !dataset.depth_keys.contains(k))
+            .cloned()
+            .collect();
+        if colour.is_empty() {
             return Err(LerobotError::NoCamera {
                 features: dataset.feature_keys.clone(),
             });
         }
-        dataset.video_keys.clone()
+        colour
     } else {
         for c in &opts.cameras {
             if !dataset.video_keys.contains(c) {

@@ -57,6 +57,8 @@ pub struct Dataset {
     pub info: Value,
     /// Feature keys with `dtype: video`, in `info.json` order.
     pub video_keys: Vec<String>,
+    /// The video features marked `video.is_depth_map` (not embedded unless asked for).
+    pub depth_keys: Vec<String>,
     /// Every feature key, in `info.json` order.
     pub feature_keys: Vec<String>,
     /// Task strings by `task_index`.
@@ -112,11 +114,19 @@ impl Dataset {
             .and_then(Value::as_object)
             .ok_or_else(|| bad("no features object".into()))?;
         let mut video_keys = Vec::new();
+        let mut depth_keys = Vec::new();
         let mut feature_keys = Vec::new();
         for (key, f) in features {
             feature_keys.push(key.clone());
             if f.get("dtype").and_then(Value::as_str) == Some("video") {
                 video_keys.push(key.clone());
+                let depth = f
+                    .pointer("/info/video.is_depth_map")
+                    .and_then(Value::as_bool)
+                    .unwrap_or(false);
+                if depth {
+                    depth_keys.push(key.clone());
+                }
             }
         }
         let template = |key: &str| -> Result<String, LerobotError> {
@@ -159,6 +169,7 @@ impl Dataset {
             fps,
             info,
             video_keys,
+            depth_keys,
             feature_keys,
             tasks,
             episodes,

@@ -47,7 +47,7 @@ pub enum LerobotError {
         list_or_none(known)
     )]
     UnknownCamera { camera: String, known: Vec<String> },
-    #[error("this dataset has no video feature to embed (features: {}); pass --embedding-column with a column of precomputed embeddings", list_or_none(features))]
+    #[error("this dataset has no colour video feature to embed (features: {}); pass --camera for a depth video, or --embedding-column with a column of precomputed embeddings", list_or_none(features))]
     NoCamera { features: Vec<String> },
     #[error("column {column:?} is not in the data files (columns: {}); pass the name of a float-vector column", list_or_none(known))]
     UnknownColumn { column: String, known: Vec<String> },
