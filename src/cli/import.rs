@@ -243,22 +243,43 @@ impl Sink for ServerSink {
 
     fn store(&mut self, record: EpisodeRecord) -> Result<std::result::Result<u64, String>> {
         let body = serde_json::to_vec(&as_b64(record)).context("encoding the episode")?;
-        let r = self
-            .authorized(self.agent.post(&format!("{}/v1/episodes", self.base)))
-            .set("Content-Type", "application/json");
-        match r.send_bytes(&body) {
-            Ok(resp) => {
-                let v: Value = resp.into_json().context("reading the ingest answer")?;
-                Ok(Ok(v["corpus_version"].as_u64().unwrap_or_default()))
+        // A busy service answers 503 with Retry-After (its write queue is full): wait and
+        // send again, for up to a minute, rather than give the episode up.
+        let mut waited = std::time::Duration::ZERO;
+        loop {
+            let r = self
+                .authorized(self.agent.post(&format!("{}/v1/episodes", self.base)))
+                .set("Content-Type", "application/json");
+            match r.send_bytes(&body) {
+                Ok(resp) => {
+                    let v: Value = resp.into_json().context("reading the ingest answer")?;
+                    return Ok(Ok(v["corpus_version"].as_u64().unwrap_or_default()));
+                }
+                Err(ureq::Error::Status(503, resp)) if waited.as_secs() < 60 => {
+                    let secs = resp
+                        .header("Retry-After")
+                        .and_then(|v| v.parse::<u64>().ok())
+                        .unwrap_or(1)
+                        .clamp(1, 10);
+                    let pause = std::time::Duration::from_secs(secs);
+                    std::thread::sleep(pause);
+                    waited += pause;
+                }
+                Err(ureq::Error::Status(code @ (400 | 409 | 413 | 422), resp)) => {
+                    return Ok(Err(format!(
+                        "the service refused it ({code}): {}",
+                        error_message(resp)
+                    )))
+                }
+                Err(ureq::Error::Status(code, resp)) => {
+                    anyhow::bail!("POST /v1/episodes answered {code}: {}", error_message(resp))
+                }
+                Err(e) => {
+                    return Err(
+                        anyhow::Error::new(e).context(format!("POST {}/v1/episodes", self.base))
+                    )
+                }
             }
-            Err(ureq::Error::Status(code @ (400 | 409 | 413 | 422), resp)) => Ok(Err(format!(
-                "the service refused it ({code}): {}",
-                error_message(resp)
-            ))),
-            Err(ureq::Error::Status(code, resp)) => {
-                anyhow::bail!("POST /v1/episodes answered {code}: {}", error_message(resp))
-            }
-            Err(e) => Err(anyhow::Error::new(e).context(format!("POST {}/v1/episodes", self.base))),
         }
     }
 
