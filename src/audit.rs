@@ -2,7 +2,7 @@
 //! sample of its episodes.
 //!
 //! The hnsw engine's only error is an episode that should have been among a frame's top `m`
-//! and was not nominated (README, "The hnsw engine"); `urvc bench agreement` measures it on
+//! and was not nominated (README, "The hnsw engine"); `urvc-bench agreement` measures it on
 //! synthetic corpora small enough to label exactly. On a real corpus of 10^4 episodes the
 //! exact labels of every frame cost hours, but those of a few episodes do not: a frame's
 //! representatives depend only on its own episode and each other one, so matching `s`
@@ -14,7 +14,6 @@ use std::collections::HashSet;
 
 use serde::Serialize;
 
-use crate::bench_scale::percentile;
 use crate::config::Config;
 use crate::corpus::{self, CorpusOptions, TaskSnapshot};
 use crate::correct::exact::{match_pair, EpisodeView, MatchParams, PairScratch};
@@ -165,7 +164,7 @@ pub fn audit_task(
         frames_audited: frames,
         pairs: pairs.len() as u64,
         mae: err.iter().sum::<f64>() / frames.max(1) as f64,
-        p99_abs_error: percentile(&err, 0.99),
+        p99_abs_error: crate::correct::metrics::quantile(&err, 0.99).unwrap_or(0.0),
         max_abs_error: err.last().copied().unwrap_or(0.0),
         share_over_0_01: err.iter().filter(|&&x| x > 0.01).count() as f64 / frames.max(1) as f64,
         worst_episode: worst,

@@ -197,7 +197,7 @@ pub const DEFAULT_BOUND_DIM: usize = 32;
 pub const DEFAULT_CHECKPOINT_EVERY: u64 = 1000;
 
 /// Frames at which `auto` switches from exact to hnsw: where the exact engine's POST→labels
-/// p95 passes ~0.4 s (`urvc bench serve`, bench/RESULTS.md: 396 ms at 10^5 frames).
+/// p95 passes ~0.4 s (`urvc-bench serve`, bench/RESULTS.md: 396 ms at 10^5 frames).
 pub const DEFAULT_AUTO_SWITCH_FRAMES: usize = 100_000;
 
 impl EngineConfig {

@@ -17,8 +17,6 @@
 //!   they nominate the episode pairs that the exact pair engine then matches.
 //! - [`synth`]: seeded synthetic corpora with known ground-truth progress, for tests, the
 //!   demo and benchmarks.
-//! - [`bench`]: the measurements behind `urvc bench …` (throughput as ratios against a
-//!   baseline run in the same process).
 //! - [`config`]: the service's configuration: defaults, `config/urvc.toml`, `URVC_…` env, flags.
 //! - [`vectors`]: embeddings held as f32 or, with `engine.vectors = "f16"`, rounded to f16
 //!   once where they enter (half the memory; the one place labels change).
@@ -31,10 +29,7 @@
 //!   recordings uploaded over HTTP and their thumbnails (`api::mcap`), the background
 //!   diagnostics of `/v1/stats` (`api::diagnostics`), the dashboard and its read routes
 //!   (`api::ui`).
-//! - [`bench_index`]: `urvc bench agreement`, the hnsw engine against exact.
 //! - [`audit`]: `urvc audit`, a stored corpus's served labels against exact ones, sampled.
-//! - [`bench_scale`]: `urvc bench scale`, a corpus streamed through the write path.
-//! - [`bench_serve`]: `urvc bench serve`, a bounded loopback load generator.
 //! - [`ingest`]: outside data in — MCAP recordings and LeRobot datasets (parquet tables, MP4
 //!   videos decoded by FFmpeg's libraries) read into episodes, camera frames embedded by an
 //!   ONNX image encoder (SigLIP-2) through ONNX Runtime loaded at run time.
@@ -47,12 +42,9 @@
 //! the command line; it is the only place that prints, reads files or turns errors into exit
 //! codes.
 
+pub mod alloc;
 pub mod api;
 pub mod audit;
-pub mod bench;
-pub mod bench_index;
-pub mod bench_scale;
-pub mod bench_serve;
 pub mod config;
 pub mod corpus;
 pub mod correct;

@@ -6,7 +6,7 @@
 //! batch run's input), and everything after works on the rounded values: an f16 value
 //! widens to f32 exactly, so the products, the f64 re-scores, the graphs and the labels are
 //! those of the rounded episode held in f32, only half the size. The rounding is the one
-//! place labels change; `urvc bench agreement` reports by how much.
+//! place labels change; `urvc-bench agreement` reports by how much.
 
 use std::borrow::Cow;
 use std::ops::Range;

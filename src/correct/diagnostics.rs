@@ -45,7 +45,7 @@ impl Quantiles {
             return None;
         }
         values.sort_unstable_by(f32::total_cmp);
-        let at = |q: f64| f64::from(values[((values.len() - 1) as f64 * q).round() as usize]);
+        let at = |q: f64| f64::from(super::metrics::quantile(values, q).unwrap_or(f32::NAN));
         Some(Quantiles {
             p05: at(0.05),
             p25: at(0.25),

@@ -558,6 +558,19 @@ fn ranks_of_sorted(x: &[f64], idx: &[(i64, u32)]) -> Vec<f64> {
     r
 }
 
+/// The rank (0-based, ascending) of the `q`-quantile among `n` values, `round((n − 1) · q)`:
+/// the one quantile rule here (the ρ quantile, the diagnostics' distributions, the audit's and
+/// the benchmarks' percentiles).
+pub fn quantile_rank(n: usize, q: f64) -> usize {
+    let last = n.saturating_sub(1);
+    ((last as f64 * q.clamp(0.0, 1.0)).round() as usize).min(last)
+}
+
+/// The `q`-quantile of `sorted` (ascending) by [`quantile_rank`]; `None` for no values.
+pub fn quantile<T: Copy>(sorted: &[T], q: f64) -> Option<T> {
+    sorted.get(quantile_rank(sorted.len(), q)).copied()
+}
+
 /// An integer that orders as `f64::total_cmp` orders `v`.
 pub(crate) fn total_key(v: f64) -> i64 {
     let bits = v.to_bits() as i64;
@@ -586,6 +599,19 @@ pub fn mean_std(v: &[f64]) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn quantiles_take_the_rounded_rank() {
+        let v = [1.0, 2.0, 3.0, 4.0, 5.0];
+        assert_eq!(quantile(&v, 0.0), Some(1.0));
+        assert_eq!(quantile(&v, 0.5), Some(3.0));
+        // (5 − 1) · 0.99 = 3.96 rounds to rank 4; 0.6 · 4 = 2.4 to rank 2.
+        assert_eq!(quantile(&v, 0.99), Some(5.0));
+        assert_eq!(quantile(&v, 0.6), Some(3.0));
+        assert_eq!(quantile(&v, 1.0), Some(5.0));
+        assert_eq!(quantile::<f64>(&[], 0.5), None);
+        assert_eq!(quantile_rank(1, 0.99), 0);
+    }
 
     #[test]
     fn threshold_keys_read_like_the_spec() {

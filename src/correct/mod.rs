@@ -305,7 +305,7 @@ pub fn correct_task(
             .flat_map(|(s, k)| state.matches(s, k).iter().map(|m| m.sim))
             .collect();
         if !sims.is_empty() {
-            let at = ((sims.len() - 1) as f64 * q).round() as usize;
+            let at = metrics::quantile_rank(sims.len(), q);
             let (_, v, _) = sims.select_nth_unstable_by(at, f64::total_cmp);
             effective.rho = *v;
         }

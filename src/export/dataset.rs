@@ -633,7 +633,7 @@ fn number_lists(field: &Field, values: &[Value], path: &Path) -> Result<ArrayRef
 /// Replaces the statistics LeRobot keeps of a feature (the keys `stats` has: `min`, `max`,
 /// `mean`, `std`, `count`, `qNN`) with those of `values`, each a one-element list as LeRobot
 /// writes a one-dimensional feature's. `std` is the population deviation (numpy's default),
-/// quantiles interpolate linearly between order statistics (numpy's default).
+/// quantiles are urvc's one rule ([`crate::correct::metrics::quantile`]).
 pub fn update_stats(stats: &mut Value, values: &[i64]) {
     let Some(obj) = stats.as_object_mut() else {
         return;
@@ -650,13 +650,8 @@ pub fn update_stats(stats: &mut Value, values: &[i64]) {
         .map(|&v| (v as f64 - mean).powi(2))
         .sum::<f64>()
         / n as f64;
-    let quantile = |q: f64| {
-        let pos = q * (n - 1) as f64;
-        let lo = pos.floor() as usize;
-        let hi = pos.ceil() as usize;
-        let (a, b) = (sorted[lo] as f64, sorted[hi] as f64);
-        a + (pos - lo as f64) * (b - a)
-    };
+    let quantile =
+        |q: f64| crate::correct::metrics::quantile(&sorted, q).unwrap_or_default() as f64;
     for (key, v) in obj.iter_mut() {
         let new = match key.as_str() {
             "min" => Value::from(sorted[0]),
@@ -700,9 +695,9 @@ mod tests {
         // Population std of 0, 1, 1, 3: sqrt(((1.25)² + 2·(0.25)² + (1.75)²) / 4).
         let std = s["std"][0].as_f64().expect("std");
         assert!((std - 1.0897247358851685).abs() < 1e-12, "{std}");
-        // numpy.quantile([0, 1, 1, 3], 0.5) = 1; at 0.99: 1 + 0.97·2 = 2.94.
+        // Ranks round(3 · 0.5) = 2 and round(3 · 0.99) = 3 of 0, 1, 1, 3.
         assert_eq!(s["q50"], serde_json::json!([1.0]));
-        assert!((s["q99"][0].as_f64().expect("q99") - 2.94).abs() < 1e-12);
+        assert_eq!(s["q99"], serde_json::json!([3.0]));
         assert_eq!(s["other"], "kept");
     }
 }

@@ -30,6 +30,7 @@
 //! its next write once it is ready ([`TaskIndex::poll_rebuilds`]), and a checkpoint waits
 //! for every rebuild in flight ([`TaskIndex::finish_rebuilds`]).
 
+pub mod agreement;
 pub mod persist;
 pub mod projection;
 pub mod rows;
@@ -49,7 +50,7 @@ use crate::vectors::EmbRef;
 pub use projection::Projection;
 use rows::{key, with_query, OwnedRows, Rows, SharedL2, VectorTable, QUERY};
 
-/// How the graphs are built and searched. Defaults measured with `urvc bench agreement`
+/// How the graphs are built and searched. Defaults measured with `urvc-bench agreement`
 /// (bench/RESULTS.md).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

@@ -10,14 +10,12 @@
 //! - [`thumbnail`]: the small JPEG kept per stored frame of an image recording.
 //! - [`decode`]: the hand-written decoders of the few message layouts read (protobuf and JSON
 //!   `foxglove.CompressedImage`, ROS 2 CDR `sensor_msgs` images and `std_msgs` float arrays).
-//! - [`bench`]: `urvc bench embed`, the encoder against Python onnxruntime on the same images.
 //!
 //! Nothing here prints or exits: the command line (`urvc embed`) and the HTTP service call
 //! [`mcap::episode_from_mcap`] and turn an [`IngestError`] into an exit code or a 4xx.
 //!
 //! [`EpisodeRecord`]: crate::model::EpisodeRecord
 
-pub mod bench;
 pub mod decode;
 pub mod encoder;
 pub mod lerobot;

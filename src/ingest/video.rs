@@ -344,7 +344,7 @@ fn to_rgb(frame: &Frame, scaler: &mut Option<scaling::Context>) -> Result<RgbIma
 }
 
 /// Decodes every frame of the video at `path` without converting any: how many there are
-/// (for `urvc bench import`, which times it).
+/// (for `urvc-bench import`, which times it).
 pub fn decode_all(path: &Path, threads: usize) -> Result<usize, VideoError> {
     init();
     let mut input = ffmpeg::format::input(path).map_err(|e| VideoError::Open {

@@ -5,7 +5,7 @@ pyarrow (and pandas for v3.0's tasks table) for the tables, PyAV's libsvtav1 (AV
 
     python3 tests/data/make_lerobot_fixtures.py OUT_DIR
     python3 tests/data/make_lerobot_fixtures.py OUT_DIR --bench --episodes 8 --length 150 \
-        --width 640 --height 480 --fps 30      # one v3.0 AV1 camera, for `urvc bench import`
+        --width 640 --height 480 --fps 30      # one v3.0 AV1 camera, for `urvc-bench import`
 
 - OUT_DIR/v30_av1: codebase_version v3.0, 10 fps, two cameras (AV1), 5 episodes of two tasks;
   episodes 0-3 share data file chunk-000/file-000 and each camera's video file-000.mp4,

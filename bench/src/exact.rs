@@ -1,4 +1,4 @@
-//! Measurements behind `urvc bench …`. Every speed is reported beside a baseline run in the
+//! Measurements behind `urvc-bench …`. Every speed is reported beside a baseline run in the
 //! same process, as a ratio, because these machines are shared and noisy.
 
 use std::time::Instant;
@@ -7,11 +7,11 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
 use serde::Serialize;
 
-use crate::correct::{correct_task, RunOptions};
-use crate::model::{validate, Episode, Params};
-use crate::synth::{generate, SynthConfig};
+use urvc::correct::{correct_task, RunOptions};
+use urvc::model::{validate, Episode, Params};
+use urvc::synth::{generate, SynthConfig};
 
-/// Parameters of `urvc bench exact`.
+/// Parameters of `urvc-bench exact`.
 #[derive(Debug, Clone)]
 pub struct ExactBenchConfig {
     pub episodes: usize,
@@ -25,7 +25,7 @@ pub struct ExactBenchConfig {
     pub threads: usize,
 }
 
-/// What `urvc bench exact` measured.
+/// What `urvc-bench exact` measured.
 #[derive(Debug, Clone, Serialize)]
 pub struct ExactBenchReport {
     pub episodes: usize,
@@ -166,7 +166,7 @@ pub fn plain_gemm_gflops(m: usize, n: usize, k: usize, repeats: usize, par: Par)
     (2.0 * (m * n * k) as f64 * repeats as f64) / secs / 1e9
 }
 
-/// Runs `urvc bench exact`.
+/// Runs `urvc-bench exact`.
 pub fn bench_exact(cfg: &ExactBenchConfig) -> ExactBenchReport {
     let corpus = synth_corpus(cfg.episodes, cfg.frames, cfg.dim, cfg.seed);
     let refs: Vec<&Episode> = corpus.iter().collect();
@@ -179,7 +179,7 @@ pub fn bench_exact(cfg: &ExactBenchConfig) -> ExactBenchReport {
         .enumerate()
         .flat_map(|(a, ea)| refs[a + 1..].iter().map(move |eb| (ea, eb)))
         .map(|(ea, eb)| {
-            crate::correct::exact::band_pair_count(
+            urvc::correct::exact::band_pair_count(
                 &ea.time_labels(),
                 &eb.time_labels(),
                 cfg.params.tau,
@@ -251,156 +251,11 @@ pub fn bench_exact(cfg: &ExactBenchConfig) -> ExactBenchReport {
         gemm_threaded_gflops,
         threaded_ratio: threaded_gflops / gemm_threaded_gflops,
         threaded_labels_identical: same,
-        kernel: format!("{:?}", crate::correct::kernel::Kernel::detect()),
+        kernel: format!("{:?}", urvc::correct::kernel::Kernel::detect()),
         cpu_ratio,
         naive_episodes: sub.len(),
         naive_seconds,
         naive_scaled_seconds,
         speedup_over_naive: naive_scaled_seconds / correction_seconds,
     }
-}
-
-/// One line of `urvc bench options`: a labelling variant on one synthetic regime.
-#[derive(Debug, Clone, Serialize)]
-pub struct OptionsRow {
-    pub regime: String,
-    pub variant: String,
-    pub spearman: Option<f64>,
-    pub voc: Option<f64>,
-    pub mae: f64,
-    pub regression_precision: Option<f64>,
-    pub regression_recall: Option<f64>,
-    pub informative: Option<bool>,
-}
-
-/// The regimes of `urvc bench options`: name and synth knobs (progress weight, shared scene).
-pub const OPTION_REGIMES: [(&str, f64, f64); 3] = [
-    ("informative (w=1, shared=0)", 1.0, 0.0),
-    ("weak (w=0.1, shared=3)", 0.1, 3.0),
-    ("uninformative (w=0, shared=3)", 0.0, 3.0),
-];
-
-/// The variants of `urvc bench options`: the paper's default and each option beyond it.
-pub fn option_variants() -> Vec<(&'static str, crate::model::Refine)> {
-    use crate::model::Refine;
-    let r = Refine::default;
-    vec![
-        ("paper default", r()),
-        (
-            "rho_quantile 0.9",
-            Refine {
-                rho_quantile: Some(0.9),
-                ..r()
-            },
-        ),
-        (
-            "delta 0.005",
-            Refine {
-                delta: Some(0.005),
-                ..r()
-            },
-        ),
-        (
-            "temperature 0.005",
-            Refine {
-                temperature: Some(0.005),
-                ..r()
-            },
-        ),
-        (
-            "center",
-            Refine {
-                center: true,
-                ..r()
-            },
-        ),
-        (
-            "whiten",
-            Refine {
-                whiten: true,
-                ..r()
-            },
-        ),
-        (
-            "center + rho_quantile 0.9",
-            Refine {
-                center: true,
-                rho_quantile: Some(0.9),
-                ..r()
-            },
-        ),
-        (
-            "center + temperature 0.05",
-            Refine {
-                center: true,
-                temperature: Some(0.05),
-                ..r()
-            },
-        ),
-    ]
-}
-
-/// Runs `urvc bench options`: time, the paper's default and each option, side by side, on
-/// synthetic corpora with known progress in each regime.
-pub fn bench_options(episodes: usize, frames: usize, dim: usize, seed: u64) -> Vec<OptionsRow> {
-    let mut rows = Vec::new();
-    for (regime, w, shared) in OPTION_REGIMES {
-        let cfg = SynthConfig {
-            episodes,
-            frames,
-            dim,
-            seed,
-            progress_weight: w,
-            shared,
-            ..SynthConfig::default()
-        };
-        let corpus: Vec<Episode> = generate(&cfg)
-            .into_iter()
-            .filter_map(|r| validate(r).ok())
-            .collect();
-        let refs: Vec<&Episode> = corpus.iter().collect();
-        let opts = RunOptions {
-            diagnostics: true,
-            threads: 2,
-            ..RunOptions::default()
-        };
-        let mut first = true;
-        for (name, refine) in option_variants() {
-            let params = Params {
-                refine,
-                ..Params::default()
-            };
-            let res = correct_task("bench", &refs, &params, opts, &mut |_| {});
-            let gt = res.stats.ground_truth.clone();
-            if first {
-                // Time itself, from the same run's ground truth.
-                if let Some(gt) = &gt {
-                    rows.push(OptionsRow {
-                        regime: regime.to_string(),
-                        variant: "time g = t/T".into(),
-                        spearman: gt.spearman_time,
-                        voc: gt.voc_time,
-                        mae: gt.mae_time,
-                        regression_precision: None,
-                        regression_recall: None,
-                        informative: None,
-                    });
-                }
-                first = false;
-            }
-            if let Some(gt) = gt {
-                rows.push(OptionsRow {
-                    regime: regime.to_string(),
-                    variant: name.to_string(),
-                    spearman: gt.spearman_corrected,
-                    voc: gt.voc_corrected,
-                    mae: gt.mae_corrected,
-                    regression_precision: gt.regression_precision,
-                    regression_recall: gt.regression_recall,
-                    informative: res.stats.diagnostics.as_ref().map(|d| d.informative),
-                });
-            }
-        }
-    }
-    rows
 }

@@ -1,4 +1,4 @@
-//! `urvc bench agreement`: the `hnsw` engine against the exact engine with the same cap, on
+//! `urvc-bench agreement`: the `hnsw` engine against the exact engine with the same cap, on
 //! one synthetic corpus, for a grid of index settings — the trade-off table of issue 4.
 //!
 //! Agreement is measured on what the labels are made of: for every frame, the matches
@@ -11,11 +11,11 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::correct::{correct_task, Engine, RunOptions, TaskResult};
-use crate::index::IndexParams;
-use crate::model::{Episode, Params};
+use urvc::correct::{correct_task, Engine, RunOptions, TaskResult};
+use urvc::index::IndexParams;
+use urvc::model::{Episode, Params};
 
-/// Parameters of `urvc bench agreement`.
+/// Parameters of `urvc-bench agreement`.
 #[derive(Debug, Clone)]
 pub struct AgreementConfig {
     pub episodes: usize,
@@ -48,7 +48,7 @@ pub struct AgreementRow {
     pub positive_differs: f64,
 }
 
-/// What `urvc bench agreement` measured.
+/// What `urvc-bench agreement` measured.
 #[derive(Debug, Clone, Serialize)]
 pub struct AgreementReport {
     pub episodes: usize,
@@ -218,47 +218,9 @@ fn run(episodes: &[Episode], params: &Params, engine: Engine, threads: usize) ->
     correct_task("bench", &refs, params, opts, &mut |_| {})
 }
 
-/// Compares `candidate` with `reference` (same corpus, same order).
-pub fn agreement(reference: &TaskResult, candidate: &TaskResult) -> (f64, f64, f64, f64, f64) {
-    let (mut hit, mut total) = (0u64, 0u64);
-    for (re, ce) in reference.used.iter().zip(&candidate.used) {
-        for (rf, cf) in re.iter().zip(ce) {
-            total += rf.len() as u64;
-            hit += rf
-                .iter()
-                .filter(|m| cf.iter().any(|c| c.episode == m.episode && c.k == m.k))
-                .count() as u64;
-        }
-    }
-    let mut err: Vec<f64> = Vec::new();
-    let (mut differs, mut frames) = (0u64, 0u64);
-    for (rl, cl) in reference.labels.iter().zip(&candidate.labels) {
-        for (a, b) in rl.corrected.iter().zip(cl.corrected.iter()) {
-            err.push((a - b).abs());
-        }
-        for (a, b) in rl.positive.iter().zip(cl.positive.iter()) {
-            frames += 1;
-            differs += u64::from(a != b);
-        }
-    }
-    err.sort_by(f64::total_cmp);
-    let mae = err.iter().sum::<f64>() / err.len().max(1) as f64;
-    let p99 = err
-        .get(((err.len() as f64 * 0.99).ceil() as usize).saturating_sub(1))
-        .copied()
-        .unwrap_or(0.0);
-    let max = err.last().copied().unwrap_or(0.0);
-    let recall = if total == 0 {
-        1.0
-    } else {
-        hit as f64 / total as f64
-    };
-    (recall, mae, p99, max, differs as f64 / frames.max(1) as f64)
-}
-
 /// Runs the exact engine once, then each variant, and tabulates agreement and time.
 pub fn bench_agreement(cfg: &AgreementConfig, progress: &mut dyn FnMut(&str)) -> AgreementReport {
-    let episodes = crate::bench::synth_corpus(cfg.episodes, cfg.frames, cfg.dim, cfg.seed);
+    let episodes = crate::exact::synth_corpus(cfg.episodes, cfg.frames, cfg.dim, cfg.seed);
     progress("exact");
     let t0 = Instant::now();
     let exact = run(&episodes, &cfg.params, Engine::Exact, cfg.threads);
@@ -270,7 +232,7 @@ pub fn bench_agreement(cfg: &AgreementConfig, progress: &mut dyn FnMut(&str)) ->
         let input = if *f16 {
             rounded = episodes
                 .iter()
-                .map(|e| e.clone().with_precision(crate::vectors::Precision::F16))
+                .map(|e| e.clone().with_precision(urvc::vectors::Precision::F16))
                 .collect::<Vec<_>>();
             &rounded
         } else {
@@ -283,7 +245,14 @@ pub fn bench_agreement(cfg: &AgreementConfig, progress: &mut dyn FnMut(&str)) ->
         };
         let res = run(input, &cfg.params, engine, cfg.threads);
         let seconds = t.elapsed().as_secs_f64();
-        let (recall, mae, p99, max, positive_differs) = agreement(&exact, &res);
+        let a = urvc::index::agreement::agreement(&exact, &res);
+        let (recall, mae, p99, max, positive_differs) = (
+            a.recall,
+            a.mae,
+            a.p99_abs_error,
+            a.max_abs_error,
+            a.positive_differs,
+        );
         rows.push(AgreementRow {
             variant: name.clone(),
             index: *ip,

@@ -1,4 +1,4 @@
-//! `urvc bench serve`: the service measured over loopback, bounded in count and time.
+//! `urvc-bench serve`: the service measured over loopback, bounded in count and time.
 //!
 //! An in-process `urvc serve` on a fresh data directory is fed synthetic 768-d episodes
 //! (b64 f32, as a rig would send them). At each target corpus size it times `probe` single
@@ -15,11 +15,12 @@ use axum::body::Bytes;
 use base64::Engine as _;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
+use urvc::correct::metrics::quantile;
 
-use crate::api::client::Client;
-use crate::config::Config;
-use crate::model::EpisodeRecord;
-use crate::synth::{generate, SynthConfig};
+use urvc::api::client::Client;
+use urvc::config::Config;
+use urvc::model::EpisodeRecord;
+use urvc::synth::{generate, SynthConfig};
 
 /// The benchmark's knobs.
 #[derive(Debug, Clone, clap::Args)]
@@ -61,7 +62,7 @@ pub enum BenchServeError {
     #[error("server: {0}")]
     Serve(String),
     #[error("client: {0}")]
-    Client(#[from] crate::api::client::ClientError),
+    Client(#[from] urvc::api::client::ClientError),
     #[error("unexpected answer {status}: {body}")]
     Answer { status: u16, body: String },
 }
@@ -91,14 +92,6 @@ pub struct BenchServeReport {
     /// Set when the time bound stopped the run before the last size.
     pub stopped_early: Option<String>,
     pub total_secs: f64,
-}
-
-fn quantile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let i = ((sorted.len() as f64 - 1.0) * q).round() as usize;
-    sorted[i.min(sorted.len() - 1)]
 }
 
 fn b64_body(r: &EpisodeRecord) -> Vec<u8> {
@@ -139,7 +132,7 @@ pub fn run(args: &BenchServeArgs) -> Result<BenchServeReport, BenchServeError> {
             .enable_all()
             .build()
             .map_err(|e| e.to_string())?;
-        rt.block_on(crate::api::serve(
+        rt.block_on(urvc::api::serve(
             cfg,
             false,
             async {
@@ -232,14 +225,14 @@ async fn drive(
             episodes: ids.len(),
             dim: args.dim,
             post_n: lat.len(),
-            post_p50_ms: quantile(&lat, 0.5),
-            post_p95_ms: quantile(&lat, 0.95),
+            post_p50_ms: quantile(&lat, 0.5).unwrap_or(f64::NAN),
+            post_p95_ms: quantile(&lat, 0.95).unwrap_or(f64::NAN),
             post_max_ms: lat.last().copied().unwrap_or(f64::NAN),
             get_connections: args.connections,
             get_requests,
             get_rps,
-            get_p50_ms: quantile(&get_lat, 0.5),
-            get_p99_ms: quantile(&get_lat, 0.99),
+            get_p50_ms: quantile(&get_lat, 0.5).unwrap_or(f64::NAN),
+            get_p99_ms: quantile(&get_lat, 0.99).unwrap_or(f64::NAN),
         };
         eprintln!(
             "bench serve: {} frames: POST→labels p50 {:.1} ms p95 {:.1} ms (n={}); GET labels {:.0} req/s p50 {:.2} ms p99 {:.2} ms ({} conns)",

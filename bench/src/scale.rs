@@ -1,21 +1,22 @@
-//! `urvc bench scale`: streams a synthetic corpus through the service's own write path (the
+//! `urvc-bench scale`: streams a synthetic corpus through the service's own write path (the
 //! store, the single writer, the engine, the published snapshots), in process, one episode
 //! per write as rigs send them, and reports the per-episode update time as the corpus grows,
 //! the total wall time and the peak memory against the raw f16 size of the vectors.
 //!
 //! In process rather than over HTTP: the HTTP layer adds a constant per request (measured by
-//! `urvc bench serve`) and would double the memory of a 1.5 M-frame corpus in the generator.
+//! `urvc-bench serve`) and would double the memory of a 1.5 M-frame corpus in the generator.
 
 use std::time::Instant;
 
 use serde::Serialize;
+use urvc::correct::metrics::quantile;
 
-use crate::corpus::{self, CorpusOptions, EngineMode};
-use crate::model::{validate, Params};
-use crate::store::Store;
-use crate::synth::{generate_iter, SynthConfig};
+use urvc::corpus::{self, CorpusOptions, EngineMode};
+use urvc::model::{validate, Params};
+use urvc::store::Store;
+use urvc::synth::{generate_iter, SynthConfig};
 
-/// Parameters of `urvc bench scale`.
+/// Parameters of `urvc-bench scale`.
 #[derive(Debug, Clone)]
 pub struct ScaleConfig {
     pub episodes: usize,
@@ -32,7 +33,7 @@ pub struct ScaleConfig {
     /// Published versions the corpus keeps (`server.keep_versions`).
     pub keep_versions: usize,
     /// How the corpus holds its embeddings (`engine.vectors`).
-    pub vectors: crate::vectors::Precision,
+    pub vectors: urvc::vectors::Precision,
     /// Directions of the similarity bounds (`engine.bound_dim`).
     pub bound_dim: usize,
     pub data_dir: std::path::PathBuf,
@@ -54,7 +55,7 @@ pub struct ScalePoint {
     pub raw_f16_mib: f64,
 }
 
-/// What `urvc bench scale` measured.
+/// What `urvc-bench scale` measured.
 #[derive(Debug, Clone, Serialize)]
 pub struct ScaleReport {
     pub episodes: usize,
@@ -81,8 +82,8 @@ pub struct ScaleReport {
     /// The resident set after the shutdown, before the restart (VmRSS), MiB.
     pub rss_before_restart_mib: f64,
     /// The restarted corpus's labels against exact ones on a sample of episodes
-    /// ([`crate::audit`]), after the peak was read.
-    pub audit: Option<crate::audit::TaskAudit>,
+    /// ([`urvc::audit`]), after the peak was read.
+    pub audit: Option<urvc::audit::TaskAudit>,
 }
 
 /// The process's peak resident set (VmHWM), MiB; 0 where /proc is not readable.
@@ -112,16 +113,6 @@ fn status_mib(key: &str) -> f64 {
 /// to `/proc/self/clear_refs`); false where that is refused.
 pub fn reset_peak_rss() -> bool {
     std::fs::write("/proc/self/clear_refs", "5").is_ok()
-}
-
-/// The `q`-quantile of `sorted` (ascending) by the nearest-rank rule: the smallest value with
-/// at least a `q` share of the values at or below it; 0 for no values.
-pub(crate) fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    let at = ((sorted.len() as f64 * q).ceil() as usize).clamp(1, sorted.len()) - 1;
-    sorted[at]
 }
 
 /// Runs the stream. `progress(done)` after each episode.
@@ -197,8 +188,8 @@ pub fn bench_scale(
                 episodes: done,
                 frames,
                 elapsed_seconds: t0.elapsed().as_secs_f64(),
-                update_p50_ms: percentile(&w, 0.5),
-                update_p95_ms: percentile(&w, 0.95),
+                update_p50_ms: quantile(&w, 0.5).unwrap_or(0.0),
+                update_p95_ms: quantile(&w, 0.95).unwrap_or(0.0),
                 update_max_ms: w.last().copied().unwrap_or(0.0),
                 engine,
                 peak_rss_mib: peak_rss_mib(),
@@ -238,7 +229,7 @@ pub fn bench_scale(
         snap.tasks
             .values()
             .next()
-            .map(|t| crate::audit::audit_task(t, &cfg.params, cfg.audit, cfg.threads))
+            .map(|t| urvc::audit::audit_task(t, &cfg.params, cfg.audit, cfg.threads))
             .transpose()
             .map_err(|e| e.to_string())?
     } else {
@@ -262,20 +253,4 @@ pub fn bench_scale(
         rss_before_restart_mib,
         audit,
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::percentile;
-
-    #[test]
-    fn percentile_is_the_nearest_rank() {
-        let v: Vec<f64> = (1..=100).map(f64::from).collect();
-        assert_eq!(percentile(&v, 0.99), 99.0);
-        assert_eq!(percentile(&v, 0.5), 50.0);
-        assert_eq!(percentile(&v, 1.0), 100.0);
-        assert_eq!(percentile(&v, 0.0), 1.0);
-        assert_eq!(percentile(&[3.0], 0.99), 3.0);
-        assert_eq!(percentile(&[], 0.99), 0.0);
-    }
 }
