@@ -7,7 +7,7 @@
 //! peaked at 1,602 MiB with glibc, 1,423 MiB with `MALLOC_ARENA_MAX=2`, 1,098 MiB with
 //! mimalloc; at 2,000 episodes the writer as it is now peaks at 1.72× the raw f16 vectors with
 //! mimalloc at a purge delay of 0 against 1.75× with glibc and 1.70× with
-//! `MALLOC_ARENA_MAX=2` at 6% more time (bench/RESULTS.md, the write path at scale).
+//! `MALLOC_ARENA_MAX=2` at 6% more time (bench/RESULTS.md, the hnsw engine: memory).
 
 /// `mi_option_purge_delay`: its place in mimalloc's `mi_option_e` (mimalloc.h, the same in
 /// mimalloc 2 and 3), which libmimalloc-sys leaves out of its constants.
