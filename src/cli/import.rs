@@ -13,7 +13,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use base64::Engine as _;
-use clap::Args;
+use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::Value;
 
@@ -23,7 +23,16 @@ use urvc::ingest::lerobot::{
 use urvc::ingest::{Encoder, EncoderConfig, EncoderError};
 use urvc::model::EpisodeRecord;
 
-use crate::BadInput;
+use super::BadInput;
+
+#[derive(Subcommand)]
+pub enum ImportCommand {
+    /// A LeRobot dataset (v3.0 or v2.1): each episode's camera frames decoded at its
+    /// timestamps, subsampled, embedded by the ONNX encoder, and stored as one urvc episode
+    /// (meta.episode_index and meta.dataset_from_index kept), into a data directory or a
+    /// running service. Run again after an interruption: stored episodes are skipped.
+    Lerobot(ImportLerobotArgs),
+}
 
 /// `urvc import lerobot DATASET_DIR`.
 #[derive(Args)]

@@ -1,0 +1,369 @@
+//! `urvc correct`, `urvc stats`, `urvc scaling`: the batch commands over a JSON Lines corpus,
+//! and the engine flags they share.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Result;
+use clap::{Args, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use urvc::correct::scaling::scaling_study;
+use urvc::correct::{correct_corpus, CorrectError, RunOptions};
+use urvc::model::{Episode, Params};
+
+use super::io::{load, write_lines};
+use super::BadInput;
+
+/// Correct a corpus and write per-episode labels as JSON Lines.
+#[derive(Args)]
+pub struct CorrectArgs {
+    #[command(flatten)]
+    pub io: InputArg,
+    /// Where to write the labels (JSON Lines, one episode per line; `-` for stdout).
+    #[arg(long, short)]
+    pub output: PathBuf,
+    #[command(flatten)]
+    pub engine: EngineArgs,
+}
+
+/// Print the stats of each task (JSON, one object per task per line).
+#[derive(Args)]
+pub struct StatsArgs {
+    #[command(flatten)]
+    pub io: InputArg,
+    #[command(flatten)]
+    pub engine: EngineArgs,
+    /// Only this task.
+    #[arg(long)]
+    pub task: Option<String>,
+    /// Indent the JSON.
+    #[arg(long)]
+    pub pretty: bool,
+}
+
+/// The scaling study: coverage and roughness over seeded random subsets of each size.
+#[derive(Args)]
+pub struct ScalingArgs {
+    #[command(flatten)]
+    pub io: InputArg,
+    /// Subset sizes (episodes), comma-separated; sizes above a task's count are skipped.
+    #[arg(long, value_delimiter = ',', default_value = "25,50,100")]
+    pub sizes: Vec<usize>,
+    /// Random subsets per size.
+    #[arg(long, default_value_t = 5)]
+    pub repeats: usize,
+    /// Seed of the subset draws.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// What to print: a table, the JSON rows, or the table followed by one JSON line.
+    #[arg(long, value_enum, default_value_t = Format::Both)]
+    pub format: Format,
+    #[command(flatten)]
+    pub engine: EngineArgs,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum Format {
+    Table,
+    Json,
+    Both,
+}
+
+#[derive(Args)]
+pub struct InputArg {
+    /// Episodes as JSON Lines (`-` for stdin).
+    #[arg(long, short)]
+    pub input: PathBuf,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum Engine {
+    /// Every in-band pair by blocked matrix products: the reference.
+    Exact,
+    /// Band-partitioned HNSW graphs nominate the episode pairs to match (needs a cap m;
+    /// default 24): for corpora of thousands of episodes.
+    Hnsw,
+    /// The service only: exact until the corpus reaches `engine.auto_switch_frames`, then hnsw.
+    Auto,
+}
+
+#[derive(Args)]
+pub struct EngineArgs {
+    /// Band τ: candidates lie within this distance in normalized time.
+    #[arg(long, default_value_t = 0.3)]
+    tau: f64,
+    /// Threshold ρ: a representative counts only if its cosine similarity is at least this.
+    #[arg(long, default_value_t = 0.90)]
+    rho: f64,
+    /// Cap m: use at most the m most similar matches per frame [default: uncapped; 24 with
+    /// --engine hnsw].
+    #[arg(long)]
+    top_m: Option<usize>,
+    /// Horizon fraction h: the advantage looks max(1, round(h·n)) frames ahead.
+    #[arg(long, default_value_t = 0.05)]
+    horizon: f64,
+    /// Share q of a task's frames labelled `advantage: positive`.
+    #[arg(long, default_value_t = 0.2)]
+    positive_frac: f64,
+    /// Matching engine.
+    #[arg(long, value_enum, default_value_t = Engine::Exact)]
+    engine: Engine,
+    /// Worker threads for the similarity products [default: the machine's cores].
+    #[arg(long)]
+    threads: Option<usize>,
+    /// How the embeddings are held: f32 as given, or rounded to f16 (half the memory; as
+    /// `engine.vectors` of `urvc serve`, whose labels this then reproduces).
+    #[arg(long, default_value = "f32")]
+    vectors: urvc::vectors::Precision,
+    /// hnsw: frames sampled to fit the graphs' projection; a task is matched exactly until it
+    /// holds this many frames (as `urvc serve` with `engine.kind = "hnsw"`).
+    #[arg(long, default_value_t = urvc::index::IndexParams::default().fit_frames, help_heading = "hnsw engine")]
+    index_fit_frames: usize,
+    /// hnsw: candidate episodes each query frame nominates (at least m).
+    #[arg(long, default_value_t = urvc::index::IndexParams::default().episodes_per_query, help_heading = "hnsw engine")]
+    index_episodes_per_query: usize,
+    /// hnsw: normalised time around the nominating query frames a nominated episode is
+    /// matched on (1 = all frames; as `engine.index.match_radius`).
+    #[arg(long, default_value_t = urvc::index::IndexParams::default().match_radius, help_heading = "hnsw engine")]
+    index_match_radius: f64,
+    /// Beyond the paper: ρ becomes this quantile of the task's per-(frame, episode) best
+    /// in-band similarities [default: off, ρ as given].
+    #[arg(long, help_heading = "Options beyond the paper (off by default)")]
+    rho_quantile: Option<f64>,
+    /// Beyond the paper: keep only episodes whose match is within δ of the frame's best match.
+    #[arg(long, help_heading = "Options beyond the paper (off by default)")]
+    delta: Option<f64>,
+    /// Beyond the paper: similarity-weighted mean, weights exp((s − s_max)/T) [default: plain mean].
+    #[arg(long, help_heading = "Options beyond the paper (off by default)")]
+    temperature: Option<f64>,
+    /// Beyond the paper: subtract the task's mean embedding before similarity.
+    #[arg(long, help_heading = "Options beyond the paper (off by default)")]
+    center: bool,
+    /// Beyond the paper: whiten the task's embeddings (centre, unit variance per principal axis).
+    #[arg(long, help_heading = "Options beyond the paper (off by default)")]
+    whiten: bool,
+}
+
+impl EngineArgs {
+    fn params(&self) -> Result<Params> {
+        let p = Params {
+            tau: self.tau,
+            rho: self.rho,
+            top_m: self.top_m,
+            horizon: self.horizon,
+            positive_frac: self.positive_frac,
+            refine: urvc::model::Refine {
+                rho_quantile: self.rho_quantile,
+                delta: self.delta,
+                temperature: self.temperature,
+                center: self.center,
+                whiten: self.whiten,
+            },
+        };
+        let mut p = p;
+        match self.engine {
+            Engine::Exact => {}
+            Engine::Hnsw => {
+                p.top_m = Some(p.top_m.unwrap_or(urvc::correct::DEFAULT_HNSW_TOP_M));
+            }
+            Engine::Auto => {
+                return Err(BadInput(
+                    "--engine auto is for `urvc serve` (it switches as the corpus grows); use exact or hnsw here".into(),
+                )
+                .into())
+            }
+        }
+        p.validate().map_err(BadInput)?;
+        Ok(p)
+    }
+
+    fn engine(&self) -> urvc::correct::Engine {
+        match self.engine {
+            Engine::Hnsw => {
+                let index = urvc::index::IndexParams {
+                    fit_frames: self.index_fit_frames,
+                    episodes_per_query: self.index_episodes_per_query,
+                    match_radius: self.index_match_radius,
+                    ..urvc::index::IndexParams::default()
+                };
+                urvc::correct::Engine::Hnsw {
+                    index,
+                    switch_frames: index.fit_frames,
+                }
+            }
+            Engine::Exact | Engine::Auto => urvc::correct::Engine::Exact,
+        }
+    }
+
+    fn threads(&self) -> usize {
+        self.threads.unwrap_or_else(|| {
+            std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+        })
+    }
+}
+
+pub fn correct(a: CorrectArgs) -> Result<()> {
+    let CorrectArgs { io, output, engine } = a;
+    let params = engine.params()?;
+    let episodes = load(&io.input, engine.vectors)?;
+    let res = run_correction(&episodes, &params, false, engine.threads(), engine.engine())?;
+    write_lines(&output, |w| {
+        for l in res.labels_in_input_order(&episodes) {
+            serde_json::to_writer(&mut *w, l)?;
+            w.write_all(b"\n")?;
+        }
+        Ok(())
+    })
+}
+
+pub fn stats(a: StatsArgs) -> Result<()> {
+    let StatsArgs {
+        io,
+        engine,
+        task,
+        pretty,
+    } = a;
+    let params = engine.params()?;
+    let mut episodes = load(&io.input, engine.vectors)?;
+    if let Some(t) = &task {
+        episodes.retain(|e| &e.task == t);
+        if episodes.is_empty() {
+            return Err(BadInput(format!("no episode of task {t:?} in the input")).into());
+        }
+    }
+    let res = run_correction(&episodes, &params, true, engine.threads(), engine.engine())?;
+    for t in &res.tasks {
+        if let Some(d) = &t.stats.diagnostics {
+            eprintln!(
+                "task {:?}: informative: {} — {}",
+                t.task, d.informative, d.reason
+            );
+            for w in &d.warnings {
+                eprintln!("task {:?}: warning: {w}", t.task);
+            }
+        }
+    }
+    write_lines(Path::new("-"), |w| {
+        for t in &res.tasks {
+            if pretty {
+                serde_json::to_writer_pretty(&mut *w, &t.stats)?;
+            } else {
+                serde_json::to_writer(&mut *w, &t.stats)?;
+            }
+            w.write_all(b"\n")?;
+        }
+        Ok(())
+    })
+}
+
+pub fn scaling(a: ScalingArgs) -> Result<()> {
+    let ScalingArgs {
+        io,
+        sizes,
+        repeats,
+        seed,
+        format,
+        engine,
+    } = a;
+    let params = engine.params()?;
+    let episodes = load(&io.input, engine.vectors)?;
+    let mut tasks: Vec<&str> = Vec::new();
+    for e in &episodes {
+        if !tasks.contains(&e.task.as_str()) {
+            tasks.push(&e.task);
+        }
+    }
+    let mut rows = Vec::new();
+    for t in tasks {
+        let eps: Vec<&Episode> = episodes.iter().filter(|e| e.task == t).collect();
+        rows.extend(scaling_study(
+            t,
+            &eps,
+            &sizes,
+            repeats,
+            seed,
+            &params,
+            engine.threads(),
+        ));
+    }
+    if rows.is_empty() {
+        return Err(BadInput(format!(
+            "no --sizes value fits: the input has {} episodes",
+            episodes.len()
+        ))
+        .into());
+    }
+    write_lines(Path::new("-"), |w| {
+        if matches!(format, Format::Table | Format::Both) {
+            writeln!(
+                w,
+                "{:<16} {:>6} {:>7} {:>22} {:>22} {:>22}",
+                "task",
+                "size",
+                "repeats",
+                format!("coverage_band@{}", rows[0].coverage_at),
+                format!("coverage_any@{}", rows[0].coverage_at),
+                "roughness"
+            )?;
+            for r in &rows {
+                writeln!(
+                    w,
+                    "{:<16} {:>6} {:>7} {:>13.4} ± {:<6.4} {:>13.4} ± {:<6.4} {:>13.5} ± {:<6.5}",
+                    r.task,
+                    r.size,
+                    r.repeats,
+                    r.coverage_band_mean,
+                    r.coverage_band_std,
+                    r.coverage_any_mean,
+                    r.coverage_any_std,
+                    r.roughness_mean,
+                    r.roughness_std
+                )?;
+            }
+        }
+        if matches!(format, Format::Json | Format::Both) {
+            serde_json::to_writer(&mut *w, &rows)?;
+            w.write_all(b"\n")?;
+        }
+        Ok(())
+    })
+}
+
+fn run_correction(
+    episodes: &[Episode],
+    params: &Params,
+    coverage_any: bool,
+    threads: usize,
+    engine: urvc::correct::Engine,
+) -> Result<urvc::correct::CorpusResult> {
+    let total: u64 = {
+        let mut per: std::collections::HashMap<&str, u64> = Default::default();
+        for e in episodes {
+            *per.entry(&e.task).or_default() += 1;
+        }
+        per.values().map(|n| n * n.saturating_sub(1) / 2).sum()
+    };
+    let bar = ProgressBar::new(total).with_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} episode pairs, eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_message("correcting");
+    let opts = RunOptions {
+        engine,
+        coverage_any,
+        diagnostics: coverage_any,
+        corpus_version: 0,
+        threads,
+        keep_used: false,
+    };
+    let res = correct_corpus(episodes, params, opts, &mut |d, _| {
+        if d % 64 == 0 {
+            bar.set_position(d);
+        }
+    });
+    bar.finish_and_clear();
+    res.map_err(|e| match e {
+        CorrectError::Params(m) => BadInput(m).into(),
+        other => BadInput(other.to_string()).into(),
+    })
+}

@@ -1,0 +1,147 @@
+//! `urvc embed`: one MCAP recording into one episode line.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::io::write_lines;
+use super::BadInput;
+
+/// Embed an MCAP recording into one episode (a JSON line): its camera frames through an
+/// ONNX image encoder, or, when it carries them, its embeddings as they are.
+#[derive(Args)]
+pub struct EmbedArgs {
+    /// The MCAP recording (foxglove.CompressedImage JSON/protobuf, ROS 2 sensor_msgs images,
+    /// or a topic of float vectors).
+    #[arg(long, short)]
+    pub input: PathBuf,
+    /// Where to write the episode (JSON Lines, one line; `-` for stdout).
+    #[arg(long, short)]
+    pub output: PathBuf,
+    /// The ONNX image encoder (a SigLIP-2 vision tower; see README). Not needed when the
+    /// recording carries embeddings.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Encoder settings as TOML (the README's encoder config keys); flags override it.
+    #[arg(long)]
+    pub encoder_config: Option<PathBuf>,
+    /// The camera (or embedding) topic; default the first embedding topic, else the first
+    /// image topic. Repeat for several cameras (their embeddings are concatenated).
+    #[arg(long = "topic")]
+    pub topics: Vec<String>,
+    /// Frames kept per second of log time (0 keeps every frame).
+    #[arg(long, default_value_t = 5.0)]
+    pub fps: f64,
+    /// Episode id; default the recording's `urvc.episode_id` metadata.
+    #[arg(long)]
+    pub episode_id: Option<String>,
+    /// Task; default the recording's `urvc.task` metadata, else "default".
+    #[arg(long)]
+    pub task: Option<String>,
+    /// The ONNX Runtime shared library (libonnxruntime.so.1.32.0).
+    #[arg(long, env = "ORT_DYLIB_PATH")]
+    pub ort_lib: Option<PathBuf>,
+    /// Images per encoder call.
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// ONNX Runtime intra-op threads (0: one per core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+pub fn run(a: EmbedArgs) -> Result<()> {
+    let EmbedArgs {
+        input,
+        output,
+        model,
+        encoder_config,
+        topics,
+        fps,
+        episode_id,
+        task,
+        ort_lib,
+        batch_size,
+        threads,
+    } = a;
+    use urvc::ingest::{EncoderConfig, EncoderError, IngestError};
+    let bad_encoder = |e: EncoderError| -> anyhow::Error {
+        match e {
+            EncoderError::Run { .. } => e.into(),
+            other => BadInput(other.to_string()).into(),
+        }
+    };
+    let mut cfg = match &encoder_config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| {
+                BadInput(format!("cannot read --encoder-config {}: {e}", p.display()))
+            })?;
+            Some(
+                toml::from_str::<EncoderConfig>(&text)
+                    .map_err(|e| BadInput(format!("--encoder-config {}: {e}", p.display())))?,
+            )
+        }
+        None => None,
+    };
+    if let Some(m) = model {
+        match &mut cfg {
+            Some(c) => c.model = m,
+            None => cfg = Some(EncoderConfig::new(m)),
+        }
+    }
+    let encoder = match cfg {
+        Some(mut c) => {
+            if ort_lib.is_some() {
+                c.ort_lib = ort_lib;
+            }
+            if let Some(b) = batch_size {
+                c.batch_size = b;
+            }
+            if let Some(t) = threads {
+                c.intra_threads = t;
+            }
+            Some(urvc::ingest::Encoder::load(&c).map_err(bad_encoder)?)
+        }
+        None => None,
+    };
+    let opts = urvc::ingest::McapOptions {
+        topics,
+        fps,
+        episode_id,
+        task,
+    };
+    let bar = ProgressBar::new(0).with_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} frames, eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_message("embedding");
+    let record = urvc::ingest::episode_from_mcap_with_progress(
+        &input,
+        &opts,
+        encoder.as_ref(),
+        &mut |done, total| {
+            bar.set_length(total as u64);
+            bar.set_position(done as u64);
+        },
+    );
+    bar.finish_and_clear();
+    let record = record.map_err(|e| -> anyhow::Error {
+        match e {
+            IngestError::Encoder(e) => bad_encoder(e),
+            other => BadInput(other.to_string()).into(),
+        }
+    })?;
+    eprintln!(
+        "urvc: episode {:?}: {} of {} frames from {}",
+        record.episode_id,
+        record.frame_index.as_ref().map_or(0, Vec::len),
+        record.num_frames.unwrap_or(0),
+        input.display()
+    );
+    write_lines(&output, |w| {
+        serde_json::to_writer(&mut *w, &record)?;
+        w.write_all(b"\n")?;
+        Ok(())
+    })
+}
