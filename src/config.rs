@@ -186,7 +186,7 @@ impl Default for EngineConfig {
     }
 }
 
-/// Bound directions: see `bench/RESULTS.md` (sessions 9 and 17). 32, not session 9's 64:
+/// Bound directions (`bench/RESULTS.md`, the write path at scale): 32 rather than 64:
 /// on the synthetic corpus a stream took 0.96× the time with 32 (the looser bounds cost
 /// fewer directions in the bounds' GEMM than they add in the kernel) and 64 bytes a frame
 /// less, which took the 10^4-episode peak under 1.5× the raw f16 vectors.
@@ -476,7 +476,7 @@ impl Config {
         self.check_server()
     }
 
-    /// The `[server]` keys of issue 7 (auth, admission, CORS).
+    /// The `[server]` keys of access and admission (auth, queued writes, CORS).
     fn check_server(&self) -> Result<(), ConfigError> {
         let s = &self.server;
         if s.auth_read && s.token.is_none() {

@@ -1,4 +1,4 @@
-//! Fuzz-style robustness (issue 7): proptest-driven byte mutation of valid seeds for every
+//! Fuzz-style robustness: proptest-driven byte mutation of valid seeds for every
 //! decoder that takes outside bytes — episode JSON and NDJSON (nested and base64 f16/f32
 //! embeddings), the config file, MCAP recordings, the CDR / protobuf / JSON message layouts
 //! and compressed images. The property: no panic; either an error or a value that holds the

@@ -1,4 +1,4 @@
-//! Issue 7 against a real `urvc serve`: auth on reads, the cap on writes in progress, CORS
+//! Hardening against a real `urvc serve`: auth on reads, the cap on writes in progress, CORS
 //! off by default, the OpenAPI document against the router, and HTTP faults (bodies cut off,
 //! slow and oversized requests, many connections, malformed UTF-8, path tricks, duplicate
 //! keys) — each refused cleanly, nothing stored, the server still answering.

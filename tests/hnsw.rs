@@ -1,4 +1,4 @@
-//! The hnsw engine (issue 4): agreement with exact within a stated bound, exactness where
+//! The hnsw engine: agreement with exact within a stated bound, exactness where
 //! it must be exact, and the service's engine switch, equality with batch and deletions —
 //! against a real `urvc serve` over HTTP.
 
@@ -42,7 +42,7 @@ fn small_index() -> IndexParams {
     }
 }
 
-/// The bound this test states (issue 4's targets): on an informative synthetic corpus where
+/// The bound this test states (the engine's targets): on an informative synthetic corpus where
 /// the graphs skip a real share of the pairs, at least 95% of the matches exact uses are
 /// found, the mean label error is at most 0.005, and no label leaves its band.
 #[test]

@@ -1,4 +1,4 @@
-//! Images in (issue 5): the ONNX encoder against Python onnxruntime, and MCAP recordings
+//! Images in: the ONNX encoder against Python onnxruntime, and MCAP recordings
 //! written by the real Python writers, decoded into episodes.
 //!
 //! Needs `python3` with `onnx onnxruntime numpy pillow mcap mcap-ros2-support

@@ -1,4 +1,4 @@
-//! Images in over HTTP (issue 5): MCAP recordings written by the real Python writers, POSTed to
+//! Images in over HTTP: MCAP recordings written by the real Python writers, POSTed to
 //! a real `urvc serve` with the tiny ONNX encoder of `tests/data/`, end as the episodes
 //! `urvc embed` makes of them offline (bit for bit: same content hash), with the labels of
 //! `urvc correct` and a thumbnail per frame; bad recordings are refused by name and change

@@ -1,4 +1,4 @@
-//! The diagnostics of `/v1/stats` (issue 8, service part): a real `urvc serve` over HTTP gives
+//! The diagnostics of `/v1/stats` (the service's part): a real `urvc serve` over HTTP gives
 //! the verdict and diagnostics `urvc stats` gives on the same episodes in ingest order.
 
 mod service_support;

@@ -1,4 +1,4 @@
-//! Issue 7's soak: a bounded load (time- and count-limited, loopback only) against a real
+//! The soak: a bounded load (time- and count-limited, loopback only) against a real
 //! `urvc serve`, mixing POST, GET and DELETE from a few client threads; the server's RSS is
 //! sampled from `/proc/<pid>/status` and latency percentiles are kept per interval.
 //!

@@ -1,4 +1,4 @@
-//! Issue 7, faults of the storage under a real `urvc serve`: a full disk (a small tmpfs the
+//! Faults of the storage under a real `urvc serve`: a full disk (a small tmpfs the
 //! test mounts) answers 507 `storage_full` and stores nothing of the refused request, ingest
 //! resumes once space is back; a read-only data directory is a clear startup error; and
 //! `kill -9` in a loop under concurrent ingests and deletions loses nothing acknowledged.

@@ -1,4 +1,4 @@
-//! Issue 8: the informativeness verdict, and each option beyond the paper on a hand case.
+//! The informativeness verdict, and each option beyond the paper on a hand case.
 
 mod common;
 

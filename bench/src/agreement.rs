@@ -1,5 +1,5 @@
 //! `urvc-bench agreement`: the `hnsw` engine against the exact engine with the same cap, on
-//! one synthetic corpus, for a grid of index settings — the trade-off table of issue 4.
+//! one synthetic corpus, for a grid of index settings — the trade-off table of bench/RESULTS.md.
 //!
 //! Agreement is measured on what the labels are made of: for every frame, the matches
 //! (episode, frame) it used under the exact engine and under hnsw (recall of

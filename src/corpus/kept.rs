@@ -3,7 +3,7 @@
 //! Why not a `Vec` per frame: at 10^4 episodes a task has 1.5·10^6 frames with up to 30
 //! representatives each, and a `Vec` of 16-byte `(f64 sim, slot, k)` entries per frame (its
 //! allocation rounded up to the allocator's size class, plus its header) took 536 bytes a
-//! frame, a third of the raw f16 vectors (bench/RESULTS.md, session 10). Here an episode's
+//! frame, a third of the raw f16 vectors (bench/RESULTS.md, the hnsw engine: memory). Here an episode's
 //! lists share one allocation per field, as rows of a fixed stride, and a representative is
 //! 8 bytes: its similarity rounded to f32 and a 4-byte [`FrameId`], whose time label is read
 //! from a table by id.

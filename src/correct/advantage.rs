@@ -74,7 +74,7 @@ pub struct Selection {
 /// Frames kept on each side of the threshold in a [`Bracket`]. A write moves the threshold
 /// by at most as many ranks as it adds or changes frames near it; a write that moves it
 /// further costs one full selection. With 4,096 on each side, 3–12% of the writes of a task
-/// of 3,000–10^4 episodes did (bench/RESULTS.md, session 20); 16,384 cut them to a third
+/// of 3,000–10^4 episodes did (bench/RESULTS.md, the write path at scale); 16,384 cut them to a third
 /// but made the common selection slower by more than that saved.
 const BRACKET_SIDE: usize = 4096;
 

@@ -75,7 +75,7 @@ pub struct IndexParams {
     /// from the query frame (in the outer part of its `[g − τ, g + τ]` window). Such bands
     /// hold few of a query's nearest episodes, as similar frames lie close in time, but cost
     /// a full search each; 0 skips them. `episodes_per_query` or more asks them as much as
-    /// the near bands (what versions before this setting did).
+    /// the near bands.
     pub far_neighbours: usize,
     /// How close (normalised time) to a query frame a band must reach to be asked for the
     /// full `episodes_per_query`; see `far_neighbours`.
@@ -87,8 +87,7 @@ pub struct IndexParams {
     /// new episode's frames are matched against it. A nominated pair is matched on the new
     /// episode's window `[min g_q − r, max g_q + r]` over its nominating query frames `q`,
     /// not on all its frames: the frames far from every nominating query rarely have that
-    /// episode among their top m. 1 (what versions before this setting did) matches whole
-    /// episodes.
+    /// episode among their top m. 1 matches whole episodes.
     pub match_radius: f64,
     /// An earlier episode is matched only when at least this many query frames nominated
     /// it, or one query ranked it among its `sure_rank` nearest: an episode nominated once,
@@ -114,10 +113,10 @@ impl Default for IndexParams {
             band_width: 0.2,
             proj_dim: 0,
             // 8 rather than 12: a third fewer links (hnsw_rs holds an `Arc` per link), recall
-            // 0.9739 against 0.9751 at 1,000 episodes (bench/RESULTS.md, session 6).
+            // 0.9739 against 0.9751 at 1,000 episodes (bench/RESULTS.md, hnsw agreement).
             links: 8,
             // 32 rather than 48: the same recall at 1,000 episodes (0.9742 against 0.9744 in
-            // f16), 3% less time (bench/RESULTS.md, session 8).
+            // f16), 3% less time (bench/RESULTS.md, hnsw agreement).
             ef_construction: 32,
             ef_search: 64,
             // At 1,000 episodes 32 nominations per query frame reached a recall of 0.932
@@ -127,7 +126,7 @@ impl Default for IndexParams {
             // 0: at 1,000 episodes skipping the far bands left the pairs matched, the recall
             // and the label error as they were (0.802 / 0.9879 / 0.00061 against 0.800 /
             // 0.9878 / 0.00061), and at ~1,500 episodes a fifth of the searches held 0.8% of
-            // the nominations; a tenth less search time (bench/RESULTS.md, session 19).
+            // the nominations; a tenth less search time (bench/RESULTS.md, hnsw agreement).
             far_neighbours: 0,
             near_radius: 0.2,
             query_stride: 3,
@@ -137,16 +136,16 @@ impl Default for IndexParams {
             match_radius: 1.0,
             // 1: 2 matched 35% fewer pairs at 2,000 episodes, but doubled the label error
             // there (0.0011 -> 0.0025, `urvc audit`) and left 0.0066 at 10^4, above the 0.005
-            // target (bench/RESULTS.md, session 8).
+            // target (bench/RESULTS.md, the write path at scale).
             min_nominations: 1,
             sure_rank: 0,
             // 6 rather than 2 or 3: half the points, and a query's nearest frames then span
             // more distinct episodes, so recall rose (at 1,000 episodes, f16: 0.9744 at 3,
             // 0.9839 at 6; at 2,000 the label error fell from 0.0015 to 0.0011;
-            // bench/RESULTS.md, sessions 6 and 8). 8 with 56 nominations rather than 6 with
+            // bench/RESULTS.md, hnsw agreement). 8 with 56 nominations rather than 6 with
             // 64: a fourth fewer graph points for the same pairs matched and recall at 1,000
             // episodes (0.800 of exact's pairs against 0.796, recall 0.9878 against 0.9888),
-            // 0.027x the raw vectors less memory and 0.97x the time at 2,000 (session 14).
+            // 0.027x the raw vectors less memory and 0.97x the time at 2,000.
             insert_stride: 8,
             fit_frames: 8192,
             rebuild_dead_share: 0.25,

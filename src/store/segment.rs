@@ -168,7 +168,7 @@ impl Segments {
 /// Why reads and not a map: at start the store reads every live episode's vectors, 4.4 GB
 /// of f32 at 10^4 episodes of 150 × 768. Mapped, every page read stayed in the process's
 /// resident set until the map was dropped at the end of the load, so a restart peaked at
-/// twice the memory the service held while it streamed (bench/RESULTS.md, session 15). A
+/// twice the memory the service held while it streamed (bench/RESULTS.md, checkpoints and restart). A
 /// read into a buffer leaves the pages to the kernel's page cache, outside the process.
 pub struct SegmentFiles {
     dir: PathBuf,
