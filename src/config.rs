@@ -137,7 +137,7 @@ impl Default for ServerConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct EngineConfig {
     /// `exact`, `hnsw` or `auto` (exact until `auto_switch_frames`, then hnsw).
-    pub kind: String,
+    pub kind: crate::index::EngineKind,
     /// With `auto`: a task switches to hnsw once the corpus holds this many frames.
     pub auto_switch_frames: usize,
     /// The hnsw engine's graphs (`[engine.index]`).
@@ -170,7 +170,7 @@ impl Default for EngineConfig {
     fn default() -> Self {
         let p = Params::default();
         EngineConfig {
-            kind: "exact".into(),
+            kind: crate::index::EngineKind::Exact,
             auto_switch_frames: DEFAULT_AUTO_SWITCH_FRAMES,
             index: crate::index::IndexParams::default(),
             checkpoint_every: DEFAULT_CHECKPOINT_EVERY,
@@ -202,10 +202,10 @@ pub const DEFAULT_AUTO_SWITCH_FRAMES: usize = 100_000;
 
 impl EngineConfig {
     /// The correction parameters these keys give. The hnsw engine (and `auto`, which ends
-    /// as hnsw) needs a cap: without one, m = [`crate::correct::DEFAULT_HNSW_TOP_M`].
+    /// as hnsw) needs a cap: without one, m = [`crate::index::DEFAULT_HNSW_TOP_M`].
     pub fn params(&self) -> Params {
-        let top_m = match (self.kind.as_str(), self.top_m) {
-            ("hnsw" | "auto", None) => Some(crate::correct::DEFAULT_HNSW_TOP_M),
+        let top_m = match (self.kind.needs_cap(), self.top_m) {
+            (true, None) => Some(crate::index::DEFAULT_HNSW_TOP_M),
             (_, m) => m,
         };
         Params {
@@ -216,6 +216,11 @@ impl EngineConfig {
             positive_frac: self.positive_frac,
             ..Params::default()
         }
+    }
+
+    /// The engine `kind` names, with these graph settings.
+    pub fn engine(&self) -> crate::index::Engine {
+        self.kind.engine(self.index, self.auto_switch_frames)
     }
 
     /// Worker threads, with 0 resolved to the machine's cores.
@@ -233,7 +238,7 @@ impl EngineConfig {
 pub struct Overrides {
     pub listen: Option<String>,
     pub data_dir: Option<PathBuf>,
-    pub engine: Option<String>,
+    pub engine: Option<crate::index::EngineKind>,
     pub tau: Option<f64>,
     pub rho: Option<f64>,
     pub top_m: Option<usize>,
@@ -354,7 +359,7 @@ impl Config {
                 .collect();
         }
         if let Some(v) = env("URVC_ENGINE") {
-            e.kind = v;
+            e.kind = parse("URVC_ENGINE", &v)?;
         }
         if let Some(v) = env("URVC_AUTO_SWITCH_FRAMES") {
             e.auto_switch_frames = parse("URVC_AUTO_SWITCH_FRAMES", &v)?;
@@ -403,8 +408,8 @@ impl Config {
         if let Some(v) = &f.data_dir {
             s.data_dir = v.clone();
         }
-        if let Some(v) = &f.engine {
-            e.kind = v.clone();
+        if let Some(v) = f.engine {
+            e.kind = v;
         }
         if let Some(v) = f.tau {
             e.tau = v;
@@ -431,12 +436,6 @@ impl Config {
             .params()
             .validate()
             .map_err(ConfigError::Invalid)?;
-        if !matches!(self.engine.kind.as_str(), "exact" | "hnsw" | "auto") {
-            return Err(ConfigError::Invalid(format!(
-                "engine.kind is {:?}; expected \"exact\", \"hnsw\" or \"auto\"",
-                self.engine.kind
-            )));
-        }
         self.engine
             .index
             .validate(self.engine.tau)
@@ -710,8 +709,8 @@ mod tests {
     fn hnsw_and_auto_get_the_default_cap() {
         let mut e = EngineConfig::default();
         assert_eq!(e.params().top_m, None);
-        e.kind = "auto".into();
-        assert_eq!(e.params().top_m, Some(crate::correct::DEFAULT_HNSW_TOP_M));
+        e.kind = crate::index::EngineKind::Auto;
+        assert_eq!(e.params().top_m, Some(crate::index::DEFAULT_HNSW_TOP_M));
         e.top_m = Some(5);
         assert_eq!(e.params().top_m, Some(5));
     }

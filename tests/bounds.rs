@@ -8,7 +8,8 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use urvc::corpus::{self, CorpusHandle, CorpusOptions, EngineMode, Startup};
+use urvc::corpus::{self, CorpusHandle, CorpusOptions, Startup};
+use urvc::index::Engine;
 use urvc::index::IndexParams;
 use urvc::model::{validate, Episode, Params};
 use urvc::store::Store;
@@ -23,7 +24,7 @@ fn options(bound_dim: usize, threads: usize) -> CorpusOptions {
         },
         threads,
         keep_versions: 2,
-        engine: EngineMode::Hnsw {
+        engine: Engine::Hnsw {
             switch_frames: 400,
             index: IndexParams {
                 // Fewer nominations than episodes, so the graphs choose the pairs.

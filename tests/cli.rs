@@ -88,7 +88,14 @@ fn correct_writes_one_label_line_per_episode_equal_to_the_library() {
         rho: 0.8,
         ..Params::default()
     };
-    let res = correct_corpus(&episodes, &params, RunOptions::default(), &mut |_, _| {}).unwrap();
+    let res = correct_corpus(
+        &episodes,
+        &params,
+        RunOptions::default(),
+        &urvc::correct::AllPairs,
+        &mut |_, _| {},
+    )
+    .unwrap();
     let want = res.labels_in_input_order(&episodes);
     for (got, want) in labels.iter().zip(want) {
         assert_eq!(got, want);

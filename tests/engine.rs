@@ -10,7 +10,14 @@ use urvc::correct::{correct_corpus, label_episodes, CorpusResult, RunOptions};
 use urvc::model::{Episode, Labels, Params};
 
 fn run(episodes: &[Episode], p: &Params) -> CorpusResult {
-    correct_corpus(episodes, p, RunOptions::default(), &mut |_, _| {}).expect("corrects")
+    correct_corpus(
+        episodes,
+        p,
+        RunOptions::default(),
+        &urvc::correct::AllPairs,
+        &mut |_, _| {},
+    )
+    .expect("corrects")
 }
 
 fn labels_of<'a>(res: &'a CorpusResult, id: &str) -> &'a Labels {

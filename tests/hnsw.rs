@@ -5,8 +5,9 @@
 mod service_support;
 
 use service_support::*;
-use urvc::correct::{correct_corpus, correct_task, Engine, RunOptions, TaskResult};
+use urvc::correct::{RunOptions, TaskResult};
 use urvc::index::IndexParams;
+use urvc::index::{correct_corpus, correct_task, Engine};
 use urvc::model::{validate, Episode, Params};
 use urvc::synth::{generate, SynthConfig};
 
@@ -26,12 +27,11 @@ fn corpus(episodes: usize, frames: usize, dim: usize, seed: u64) -> Vec<Episode>
 fn run(episodes: &[Episode], params: &Params, engine: Engine) -> TaskResult {
     let refs: Vec<&Episode> = episodes.iter().collect();
     let opts = RunOptions {
-        engine,
         threads: 2,
         keep_used: true,
         ..RunOptions::default()
     };
-    correct_task("t", &refs, params, opts, &mut |_| {})
+    correct_task("t", &refs, params, engine, opts, &mut |_| {})
 }
 
 fn small_index() -> IndexParams {
@@ -117,15 +117,18 @@ fn hnsw_with_fewer_episodes_than_nominated_is_exact() {
 #[test]
 fn hnsw_without_a_cap_is_refused() {
     let eps = corpus(3, 10, 8, 1);
-    let opts = RunOptions {
-        engine: Engine::Hnsw {
-            index: IndexParams::default(),
-            switch_frames: 1,
-        },
-        ..RunOptions::default()
+    let engine = Engine::Hnsw {
+        index: IndexParams::default(),
+        switch_frames: 1,
     };
-    let err = correct_corpus(&eps, &Params::default(), opts, &mut |_, _| {})
-        .expect_err("no cap must be an error");
+    let err = correct_corpus(
+        &eps,
+        &Params::default(),
+        engine,
+        RunOptions::default(),
+        &mut |_, _| {},
+    )
+    .expect_err("no cap must be an error");
     assert!(err.to_string().contains("top_m"), "{err}");
 }
 

@@ -13,7 +13,7 @@ fn run(episodes: &[Episode], p: &Params, diagnostics: bool) -> CorpusResult {
         diagnostics,
         ..RunOptions::default()
     };
-    correct_corpus(episodes, p, opts, &mut |_, _| {}).expect("corrects")
+    correct_corpus(episodes, p, opts, &urvc::correct::AllPairs, &mut |_, _| {}).expect("corrects")
 }
 
 fn labels_of<'a>(res: &'a CorpusResult, id: &str) -> &'a Labels {

@@ -8,7 +8,8 @@ mod common;
 use std::sync::Arc;
 
 use common::episode;
-use urvc::corpus::{self, CorpusHandle, CorpusOptions, EngineMode, PastVersion};
+use urvc::corpus::{self, CorpusHandle, CorpusOptions, PastVersion};
+use urvc::index::Engine;
 use urvc::model::{Episode, Labels, Params};
 use urvc::store::Store;
 
@@ -44,7 +45,7 @@ fn versions_share_unchanged_series_and_keep_their_own() {
         params: Params::default(),
         threads: 1,
         keep_versions: 8,
-        engine: EngineMode::Exact,
+        engine: Engine::Exact,
         checkpoint_every: 0,
         vectors: urvc::vectors::Precision::F32,
         bound_dim: 0,

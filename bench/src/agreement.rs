@@ -11,8 +11,9 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use urvc::correct::{correct_task, Engine, RunOptions, TaskResult};
+use urvc::correct::{RunOptions, TaskResult};
 use urvc::index::IndexParams;
+use urvc::index::{correct_task, Engine};
 use urvc::model::{Episode, Params};
 
 /// Parameters of `urvc-bench agreement`.
@@ -210,12 +211,11 @@ pub fn default_variants() -> Vec<(String, IndexParams, bool)> {
 fn run(episodes: &[Episode], params: &Params, engine: Engine, threads: usize) -> TaskResult {
     let refs: Vec<&Episode> = episodes.iter().collect();
     let opts = RunOptions {
-        engine,
         threads,
         keep_used: true,
         ..RunOptions::default()
     };
-    correct_task("bench", &refs, params, opts, &mut |_| {})
+    correct_task("bench", &refs, params, engine, opts, &mut |_| {})
 }
 
 /// Runs the exact engine once, then each variant, and tabulates agreement and time.

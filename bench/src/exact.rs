@@ -193,7 +193,14 @@ pub fn bench_exact(cfg: &ExactBenchConfig) -> ExactBenchReport {
     let bracket = |par: Par| plain_gemm_gflops(m, n, k, repeats / 2, par);
     let timed = |opts: RunOptions| {
         let t = Instant::now();
-        let r = correct_task("bench", &refs, &cfg.params, opts, &mut |_| {});
+        let r = correct_task(
+            "bench",
+            &refs,
+            &cfg.params,
+            opts,
+            &urvc::correct::AllPairs,
+            &mut |_| {},
+        );
         (t.elapsed().as_secs_f64(), r)
     };
 
@@ -229,6 +236,7 @@ pub fn bench_exact(cfg: &ExactBenchConfig) -> ExactBenchReport {
         sub,
         &cfg.params,
         RunOptions::default(),
+        &urvc::correct::AllPairs,
         &mut |_| {},
     );
     let scale = res.work.band_pairs as f64 / sub_res.work.band_pairs.max(1) as f64;

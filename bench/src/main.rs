@@ -79,7 +79,7 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// The cap m both engines use.
-        #[arg(long, default_value_t = urvc::correct::DEFAULT_HNSW_TOP_M)]
+        #[arg(long, default_value_t = urvc::index::DEFAULT_HNSW_TOP_M)]
         top_m: usize,
         #[arg(long, default_value_t = 2)]
         threads: usize,
@@ -104,10 +104,10 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// exact, hnsw or auto (as `engine.kind`).
-        #[arg(long, default_value = "hnsw")]
-        engine: String,
+        #[arg(long, value_enum, default_value_t = urvc::index::EngineKind::Hnsw)]
+        engine: urvc::index::EngineKind,
         /// The cap m.
-        #[arg(long, default_value_t = urvc::correct::DEFAULT_HNSW_TOP_M)]
+        #[arg(long, default_value_t = urvc::index::DEFAULT_HNSW_TOP_M)]
         top_m: usize,
         #[arg(long, default_value_t = 2)]
         threads: usize,
@@ -461,7 +461,7 @@ fn run(command: Command) -> Result<()> {
                 dim,
                 seed,
                 params: ec.params(),
-                engine: urvc::corpus::EngineMode::from_config(&ec),
+                engine: ec.engine(),
                 threads,
                 checkpoints: vec![100, 300, 1000, 2000, 3000, 5000, 10_000, 30_000],
                 window: 50,

@@ -118,7 +118,14 @@ pub fn bench_options(episodes: usize, frames: usize, dim: usize, seed: u64) -> V
                 refine,
                 ..Params::default()
             };
-            let res = correct_task("bench", &refs, &params, opts, &mut |_| {});
+            let res = correct_task(
+                "bench",
+                &refs,
+                &params,
+                opts,
+                &urvc::correct::AllPairs,
+                &mut |_| {},
+            );
             let gt = res.stats.ground_truth.clone();
             if first {
                 // Time itself, from the same run's ground truth.

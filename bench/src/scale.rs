@@ -11,7 +11,8 @@ use std::time::Instant;
 use serde::Serialize;
 use urvc::correct::metrics::quantile;
 
-use urvc::corpus::{self, CorpusOptions, EngineMode};
+use urvc::corpus::{self, CorpusOptions};
+use urvc::index::Engine;
 use urvc::model::{validate, Params};
 use urvc::store::Store;
 use urvc::synth::{generate_iter, SynthConfig};
@@ -24,7 +25,7 @@ pub struct ScaleConfig {
     pub dim: usize,
     pub seed: u64,
     pub params: Params,
-    pub engine: EngineMode,
+    pub engine: Engine,
     pub threads: usize,
     /// Corpus sizes (episodes) at which a point of the curve is taken.
     pub checkpoints: Vec<usize>,

@@ -235,7 +235,14 @@ fn worker(rx: &mpsc::Receiver<Job>, states: &States, params: &Params) {
             };
             // A panic in the engine must not end the worker (later versions still get theirs).
             let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                correct_task(&job.task, &refs, params, opts, &mut |_| {})
+                correct_task(
+                    &job.task,
+                    &refs,
+                    params,
+                    opts,
+                    &crate::correct::AllPairs,
+                    &mut |_| {},
+                )
             }));
             let Ok(Some(d)) = result.map(|r| r.stats.diagnostics) else {
                 tracing::error!(task = job.task, "computing the diagnostics failed");

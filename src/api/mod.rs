@@ -70,7 +70,7 @@ pub struct AppState {
     /// The data directory (exports of versions no longer in memory read its store).
     pub data_dir: std::path::PathBuf,
     /// The matching engine, as configured (shown by the dashboard).
-    pub engine: String,
+    pub engine: crate::index::EngineKind,
     /// `server.auth_read`: reads need the token too.
     pub auth_read: bool,
     /// The write slots of `server.max_queued_writes`.
@@ -201,7 +201,7 @@ pub async fn serve(
             config.server.diagnostics_max_episodes,
         )?,
         data_dir: config.server.data_dir.clone(),
-        engine: config.engine.kind.clone(),
+        engine: config.engine.kind,
         auth_read: config.server.auth_read,
         writes: limits::WriteAdmission::new(config.server.max_queued_writes),
         cors_origins: config.server.cors_origins.clone(),

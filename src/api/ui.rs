@@ -211,7 +211,7 @@ async fn get_export(State(s): Shared, q: QueryResult<ExportQuery>) -> Result<Res
     // that a version gives the same file whenever it is asked for; the exact engine's served
     // labels are that recompute, the hnsw engine's may not be (after restarts or deletions),
     // so they are not exported from memory.
-    let exact = s.engine == "exact";
+    let exact = s.engine == crate::index::EngineKind::Exact;
     let source = match q.version {
         _ if !exact => match q.version {
             Some(v) if v > latest.version => {

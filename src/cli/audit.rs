@@ -5,9 +5,8 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::Args;
 
-use super::correct::Engine;
-use super::serve::engine_name;
 use super::BadInput;
+use urvc::index::EngineKind;
 
 #[derive(Args)]
 pub struct AuditArgs {
@@ -20,7 +19,7 @@ pub struct AuditArgs {
     data_dir: Option<PathBuf>,
     /// Matching engine (as the service's `engine.kind`).
     #[arg(long, value_enum)]
-    engine: Option<Engine>,
+    engine: Option<EngineKind>,
     /// Episodes per task whose exact labels are computed, evenly spaced in ingest order
     /// (each costs one episode pair per stored episode).
     #[arg(long, default_value_t = 16)]
@@ -36,7 +35,7 @@ pub struct AuditArgs {
 pub fn run(a: AuditArgs) -> Result<()> {
     let flags = urvc::config::Overrides {
         data_dir: a.data_dir,
-        engine: a.engine.map(|e| engine_name(e).to_string()),
+        engine: a.engine,
         threads: a.threads,
         ..urvc::config::Overrides::default()
     };

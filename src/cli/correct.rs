@@ -8,7 +8,8 @@ use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use urvc::correct::scaling::scaling_study;
-use urvc::correct::{correct_corpus, CorrectError, RunOptions};
+use urvc::correct::{CorrectError, RunOptions};
+use urvc::index::{correct_corpus, Engine, EngineKind};
 use urvc::model::{Episode, Params};
 
 use super::io::{load, write_lines};
@@ -76,38 +77,27 @@ pub struct InputArg {
     pub input: PathBuf,
 }
 
-#[derive(Clone, Copy, Debug, ValueEnum)]
-pub enum Engine {
-    /// Every in-band pair by blocked matrix products: the reference.
-    Exact,
-    /// Band-partitioned HNSW graphs nominate the episode pairs to match (needs a cap m;
-    /// default 24): for corpora of thousands of episodes.
-    Hnsw,
-    /// The service only: exact until the corpus reaches `engine.auto_switch_frames`, then hnsw.
-    Auto,
-}
-
 #[derive(Args)]
 pub struct EngineArgs {
     /// Band τ: candidates lie within this distance in normalized time.
-    #[arg(long, default_value_t = 0.3)]
+    #[arg(long, default_value_t = Params::default().tau)]
     tau: f64,
     /// Threshold ρ: a representative counts only if its cosine similarity is at least this.
-    #[arg(long, default_value_t = 0.90)]
+    #[arg(long, default_value_t = Params::default().rho)]
     rho: f64,
     /// Cap m: use at most the m most similar matches per frame [default: uncapped; 24 with
     /// --engine hnsw].
     #[arg(long)]
     top_m: Option<usize>,
     /// Horizon fraction h: the advantage looks max(1, round(h·n)) frames ahead.
-    #[arg(long, default_value_t = 0.05)]
+    #[arg(long, default_value_t = Params::default().horizon)]
     horizon: f64,
     /// Share q of a task's frames labelled `advantage: positive`.
-    #[arg(long, default_value_t = 0.2)]
+    #[arg(long, default_value_t = Params::default().positive_frac)]
     positive_frac: f64,
     /// Matching engine.
-    #[arg(long, value_enum, default_value_t = Engine::Exact)]
-    engine: Engine,
+    #[arg(long, value_enum, default_value_t = EngineKind::Exact)]
+    engine: EngineKind,
     /// Worker threads for the similarity products [default: the machine's cores].
     #[arg(long)]
     threads: Option<usize>,
@@ -162,11 +152,11 @@ impl EngineArgs {
         };
         let mut p = p;
         match self.engine {
-            Engine::Exact => {}
-            Engine::Hnsw => {
-                p.top_m = Some(p.top_m.unwrap_or(urvc::correct::DEFAULT_HNSW_TOP_M));
+            EngineKind::Exact => {}
+            EngineKind::Hnsw => {
+                p.top_m = Some(p.top_m.unwrap_or(urvc::index::DEFAULT_HNSW_TOP_M));
             }
-            Engine::Auto => {
+            EngineKind::Auto => {
                 return Err(BadInput(
                     "--engine auto is for `urvc serve` (it switches as the corpus grows); use exact or hnsw here".into(),
                 )
@@ -177,21 +167,17 @@ impl EngineArgs {
         Ok(p)
     }
 
-    fn engine(&self) -> urvc::correct::Engine {
+    fn engine(&self) -> Engine {
+        let index = urvc::index::IndexParams {
+            fit_frames: self.index_fit_frames,
+            episodes_per_query: self.index_episodes_per_query,
+            match_radius: self.index_match_radius,
+            ..urvc::index::IndexParams::default()
+        };
         match self.engine {
-            Engine::Hnsw => {
-                let index = urvc::index::IndexParams {
-                    fit_frames: self.index_fit_frames,
-                    episodes_per_query: self.index_episodes_per_query,
-                    match_radius: self.index_match_radius,
-                    ..urvc::index::IndexParams::default()
-                };
-                urvc::correct::Engine::Hnsw {
-                    index,
-                    switch_frames: index.fit_frames,
-                }
-            }
-            Engine::Exact | Engine::Auto => urvc::correct::Engine::Exact,
+            // `params` refuses auto; exact it would be.
+            EngineKind::Exact | EngineKind::Auto => Engine::Exact,
+            EngineKind::Hnsw => EngineKind::Hnsw.engine(index, index.fit_frames),
         }
     }
 
@@ -334,7 +320,7 @@ fn run_correction(
     params: &Params,
     coverage_any: bool,
     threads: usize,
-    engine: urvc::correct::Engine,
+    engine: Engine,
 ) -> Result<urvc::correct::CorpusResult> {
     let total: u64 = {
         let mut per: std::collections::HashMap<&str, u64> = Default::default();
@@ -349,14 +335,13 @@ fn run_correction(
     );
     bar.set_message("correcting");
     let opts = RunOptions {
-        engine,
         coverage_any,
         diagnostics: coverage_any,
         corpus_version: 0,
         threads,
         keep_used: false,
     };
-    let res = correct_corpus(episodes, params, opts, &mut |d, _| {
+    let res = correct_corpus(episodes, params, engine, opts, &mut |d, _| {
         if d % 64 == 0 {
             bar.set_position(d);
         }

@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use anyhow::Result;
 use clap::Args;
 
-use super::correct::Engine;
 use super::BadInput;
+use urvc::index::EngineKind;
 
 /// `urvc serve`: flags override the config file, which overrides the defaults (an unset
 /// flag leaves the file's or the environment's value).
@@ -24,7 +24,7 @@ pub struct ServeArgs {
     data_dir: Option<PathBuf>,
     /// Matching engine.
     #[arg(long, value_enum)]
-    engine: Option<Engine>,
+    engine: Option<EngineKind>,
     /// Band τ [default: 0.3].
     #[arg(long)]
     tau: Option<f64>,
@@ -48,19 +48,11 @@ pub struct ServeArgs {
     demo: bool,
 }
 
-pub(crate) fn engine_name(e: Engine) -> &'static str {
-    match e {
-        Engine::Exact => "exact",
-        Engine::Hnsw => "hnsw",
-        Engine::Auto => "auto",
-    }
-}
-
 pub fn run(a: ServeArgs) -> Result<()> {
     let flags = urvc::config::Overrides {
         listen: a.listen,
         data_dir: a.data_dir,
-        engine: a.engine.map(|e| engine_name(e).to_string()),
+        engine: a.engine,
         tau: a.tau,
         rho: a.rho,
         top_m: a.top_m,

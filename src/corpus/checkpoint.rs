@@ -37,9 +37,10 @@ use bincode::Options;
 use serde::{Deserialize, Serialize};
 
 use super::kept::{FrameId, KeptLists, Rows, RowsF32};
-use super::{episode_of, CorpusOptions, EngineMode, Member, TaskState, Writer};
+use super::{episode_of, CorpusOptions, Member, TaskState, Writer};
 use crate::correct::matches::Slot;
 use crate::index::persist::{file_sum, io_err, write_atomically, FileSum, IndexFile, PersistError};
+use crate::index::Engine;
 use crate::index::{IndexParams, TaskIndex};
 use crate::model::{Params, Precision};
 use crate::store::StoredEpisode;
@@ -190,10 +191,10 @@ fn codec() -> impl Options {
         .with_little_endian()
 }
 
-fn engine_key(engine: &EngineMode) -> Option<EngineKey> {
+fn engine_key(engine: &Engine) -> Option<EngineKey> {
     match *engine {
-        EngineMode::Exact => None,
-        EngineMode::Hnsw {
+        Engine::Exact => None,
+        Engine::Hnsw {
             switch_frames,
             index,
         } => Some(EngineKey {
@@ -535,7 +536,7 @@ pub(super) fn restore(w: &mut Writer, ck: Checkpoint, episodes: Vec<StoredEpisod
         if let Some(ixf) = file.index {
             let members = &ts.members;
             let (mut index, report) = TaskIndex::load(ixf, &ck.dir, &|s| episode_of(members, s));
-            if let EngineMode::Hnsw { index: ip, .. } = &w.opts.engine {
+            if let Engine::Hnsw { index: ip, .. } = &w.opts.engine {
                 index.set_search(ip);
             }
             out.bands_loaded += report.loaded;
@@ -551,7 +552,7 @@ pub(super) fn restore(w: &mut Writer, ck: Checkpoint, episodes: Vec<StoredEpisod
             index.rebuild_due();
             // Not checkpointed: any basis gives the same labels, and refitting costs less
             // than writing and checking the rows would.
-            if let EngineMode::Hnsw { index: ip, .. } = w.opts.engine {
+            if let Engine::Hnsw { index: ip, .. } = w.opts.engine {
                 ts.fit_bounds(w.opts.bound_dim, ip.fit_frames);
             }
         }

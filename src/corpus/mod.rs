@@ -37,7 +37,7 @@ use crate::correct::exact::{
 };
 use crate::correct::matches::Slot;
 use crate::correct::metrics::{self, TaskStats};
-use crate::index::{Candidate, IndexParams, TaskIndex, ToIndex};
+use crate::index::{Candidate, Engine, TaskIndex, ToIndex};
 use crate::model::{
     check_task_dim, EmbRef, Episode, InputError, InputErrorKind, Labels, Params, Precision,
 };
@@ -324,65 +324,13 @@ pub struct CorpusHandle {
     shared: Arc<Shared>,
 }
 
-/// Which engine finds the episode pairs a new episode is matched against.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum EngineMode {
-    /// Every earlier episode of the task: incremental = batch, exactly.
-    Exact,
-    /// Exact until a task holds `switch_frames` frames, then the pairs its band graphs
-    /// nominate ([`crate::index`]). `hnsw` switches once there are enough frames to fit the
-    /// projection (`index.fit_frames`), `auto` at `engine.auto_switch_frames`.
-    Hnsw {
-        switch_frames: usize,
-        #[serde(deserialize_with = "crate::index::recorded")]
-        index: IndexParams,
-    },
-}
-
-impl EngineMode {
-    /// Whether state (kept lists, graphs, saved labels) made by `other` serves this engine
-    /// ([`IndexParams::same_state`]).
-    pub fn same_state(&self, other: &EngineMode) -> bool {
-        match (self, other) {
-            (EngineMode::Exact, EngineMode::Exact) => true,
-            (
-                EngineMode::Hnsw {
-                    switch_frames: a,
-                    index: ia,
-                },
-                EngineMode::Hnsw {
-                    switch_frames: b,
-                    index: ib,
-                },
-            ) => a == b && ia.same_state(ib),
-            _ => false,
-        }
-    }
-
-    /// The mode a config's `engine.kind` names.
-    pub fn from_config(c: &crate::config::EngineConfig) -> Self {
-        match c.kind.as_str() {
-            "hnsw" => EngineMode::Hnsw {
-                switch_frames: c.index.fit_frames,
-                index: c.index,
-            },
-            "auto" => EngineMode::Hnsw {
-                switch_frames: c.auto_switch_frames,
-                index: c.index,
-            },
-            _ => EngineMode::Exact,
-        }
-    }
-}
-
 /// How the writer runs.
 #[derive(Debug, Clone, Copy)]
 pub struct CorpusOptions {
     pub params: Params,
     pub threads: usize,
     pub keep_versions: usize,
-    pub engine: EngineMode,
+    pub engine: Engine,
     /// With the hnsw engine: the writer checkpoints its state (graphs and match state) every
     /// this many versions and at a clean shutdown; 0: at a clean shutdown only.
     pub checkpoint_every: u64,
@@ -402,7 +350,7 @@ impl CorpusOptions {
             params: config.engine.params(),
             threads: config.engine.threads(),
             keep_versions: config.server.keep_versions,
-            engine: EngineMode::from_config(&config.engine),
+            engine: config.engine.engine(),
             checkpoint_every: config.engine.checkpoint_every,
             vectors: config.engine.vectors,
             bound_dim: config.engine.bound_dim,
@@ -532,7 +480,7 @@ struct SavedLabels {
     /// The engine that computed them; files from before the field do not say, and are not
     /// used (the labels of another engine or other index settings must not be served).
     #[serde(default)]
-    engine: Option<EngineMode>,
+    engine: Option<Engine>,
     tasks: Vec<SavedTask>,
 }
 
@@ -553,7 +501,7 @@ fn save_labels(
     snap: &Snapshot,
     params: &Params,
     vectors: Precision,
-    engine: EngineMode,
+    engine: Engine,
 ) -> std::io::Result<()> {
     let tasks = snap
         .tasks
@@ -1486,7 +1434,7 @@ impl Writer {
                 kept_ms = (t_kept - t_pairs).as_secs_f64() * 1e3,
                 "episode matched"
             );
-        } else if let EngineMode::Hnsw {
+        } else if let Engine::Hnsw {
             switch_frames,
             index,
         } = self.opts.engine
@@ -1548,7 +1496,7 @@ impl Writer {
                         self.opts.threads,
                     );
                     snap.stats.vectors = Some(self.opts.vectors);
-                    if let (Some(ix), EngineMode::Hnsw { switch_frames, .. }) =
+                    if let (Some(ix), Engine::Hnsw { switch_frames, .. }) =
                         (snap.stats.index.as_mut(), self.opts.engine)
                     {
                         ix.switch_frames = Some(switch_frames);

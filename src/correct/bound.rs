@@ -31,7 +31,7 @@ use half::f16;
 
 use super::exact::EpisodeView;
 use super::kernel::NR;
-use crate::index::Projection;
+use super::projection::{fit_on_sample, Projection};
 use crate::vectors::EmbRef;
 
 /// Taken off the threshold for the f32 rounding of the bound's own arithmetic (projection,
@@ -57,7 +57,7 @@ impl BoundBasis {
         if d == 0 || d >= dim {
             return None;
         }
-        let proj = crate::index::fit_on_sample(views, fit_frames, d);
+        let proj = fit_on_sample(views, fit_frames, d);
         if proj.is_identity() {
             return None;
         }

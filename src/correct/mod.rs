@@ -18,6 +18,7 @@ pub mod exact;
 pub mod kernel;
 pub mod matches;
 pub mod metrics;
+pub mod projection;
 pub mod refine;
 pub mod scaling;
 
@@ -88,28 +89,40 @@ impl CorpusResult {
     }
 }
 
-/// Which engine finds the episode pairs to match.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub enum Engine {
-    /// Every pair of episodes of a task (the reference).
-    #[default]
-    Exact,
-    /// The pairs the band graphs nominate ([`crate::index`]) once a task holds
-    /// `switch_frames` frames (every pair before); needs a cap `m`.
-    Hnsw {
-        index: crate::index::IndexParams,
-        switch_frames: usize,
-    },
+/// The episode pairs a batch run matches: `(a, b, rows)` with `a < b` positions in ingest
+/// order, `b` matched against `a` on its frames `rows` (`0..usize::MAX`: all of them).
+pub type PairList = Vec<(usize, usize, std::ops::Range<usize>)>;
+
+/// Which pairs of a task's episodes a batch run matches: every pair ([`AllPairs`], the exact
+/// engine), or those an index nominates (`crate::index::engine`).
+pub trait PairSource {
+    /// The pairs to match among `views` (in ingest order) under `params`; similarities below
+    /// `keep` are never kept.
+    fn pairs(&self, views: &[EpisodeView<'_>], params: &Params, keep: f64) -> PairList;
+    /// The engine's name as stats report it.
+    fn name(&self) -> &'static str;
 }
 
-/// The cap the `hnsw` engine uses when none is given (measured: bench/RESULTS.md).
-pub const DEFAULT_HNSW_TOP_M: usize = 24;
+/// Every pair of a task's episodes, on all frames: the exact engine.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct AllPairs;
+
+impl PairSource for AllPairs {
+    fn pairs(&self, views: &[EpisodeView<'_>], _: &Params, _: f64) -> PairList {
+        let n = views.len();
+        (0..n)
+            .flat_map(|a| (a + 1..n).map(move |b| (a, b, 0..usize::MAX)))
+            .collect()
+    }
+
+    fn name(&self) -> &'static str {
+        "exact"
+    }
+}
 
 /// Options of a batch run beyond the SPEC parameters.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct RunOptions {
-    /// The engine (default exact).
-    pub engine: Engine,
     /// Compute the band-free best similarity too (`coverage_any`); costs the full product.
     pub coverage_any: bool,
     /// Corpus version written into labels and stats.
@@ -128,17 +141,10 @@ pub fn correct_corpus(
     episodes: &[Episode],
     params: &Params,
     opts: RunOptions,
+    source: &dyn PairSource,
     progress: &mut dyn FnMut(u64, u64),
 ) -> Result<CorpusResult, CorrectError> {
     params.validate().map_err(CorrectError::Params)?;
-    if let Engine::Hnsw { index: ip, .. } = &opts.engine {
-        if params.top_m.is_none() {
-            return Err(CorrectError::Params(
-                "the hnsw engine needs a cap: set top_m (--top-m)".into(),
-            ));
-        }
-        ip.validate(params.tau).map_err(CorrectError::Params)?;
-    }
     let mut order: Vec<&str> = Vec::new();
     let mut by_task: HashMap<&str, Vec<&Episode>> = HashMap::new();
     for e in episodes {
@@ -163,7 +169,7 @@ pub fn correct_corpus(
     let mut tasks = Vec::with_capacity(order.len());
     for task in order {
         let eps = &by_task[task];
-        tasks.push(correct_task(task, eps, params, opts, &mut |d| {
+        tasks.push(correct_task(task, eps, params, opts, source, &mut |d| {
             progress(done + d, total)
         }));
         done += pairs(eps.len());
@@ -181,6 +187,7 @@ pub fn correct_task(
     episodes: &[&Episode],
     params: &Params,
     opts: RunOptions,
+    source: &dyn PairSource,
     progress: &mut dyn FnMut(u64),
 ) -> TaskResult {
     let g: Vec<Vec<f64>> = episodes.iter().map(|e| e.time_labels()).collect();
@@ -205,20 +212,8 @@ pub fn correct_task(
     }
     let mut work = Work::default();
     let mut done = 0u64;
-    let n = views.len();
     let mut mp = MatchParams::for_params(params, opts.coverage_any);
-    let pair_list: Vec<(usize, usize, std::ops::Range<usize>)> = match opts.engine {
-        Engine::Exact => (0..n)
-            .flat_map(|a| (a + 1..n).map(move |b| (a, b, 0..usize::MAX)))
-            .collect(),
-        Engine::Hnsw {
-            index: mut ip,
-            switch_frames,
-        } => {
-            ip.episodes_per_query = ip.episodes_per_query.max(params.top_m.unwrap_or(0));
-            crate::index::candidate_pairs(&views, params.tau, mp.keep, &ip, switch_frames)
-        }
-    };
+    let pair_list = source.pairs(&views, params, mp.keep);
     let total = pair_list.len();
     let pair_at = |k: usize| pair_list[k].clone();
     if refine.rho_quantile.is_some() {
@@ -351,13 +346,7 @@ pub fn correct_task(
         })
         .collect();
     let mut stats = metrics::task_stats(task, &metric_views, params, opts.corpus_version);
-    stats.engine = Some(
-        match opts.engine {
-            Engine::Exact => "exact",
-            Engine::Hnsw { .. } => "hnsw",
-        }
-        .to_string(),
-    );
+    stats.engine = Some(source.name().to_string());
     if opts.diagnostics {
         let inputs: Vec<diagnostics::EpisodeInput<'_>> = labels
             .iter()

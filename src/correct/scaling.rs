@@ -58,7 +58,7 @@ pub fn scaling_study(
                 threads,
                 ..RunOptions::default()
             };
-            let res = correct_task(task, &subset, params, opts, &mut |_| {});
+            let res = correct_task(task, &subset, params, opts, &super::AllPairs, &mut |_| {});
             let st = &res.stats;
             band.push(st.coverage[&format!("coverage_band@{key}")].unwrap_or(0.0));
             any.push(st.coverage[&format!("coverage_any@{key}")].unwrap_or(0.0));

@@ -18,7 +18,8 @@ use std::path::{Path, PathBuf};
 use rusqlite::{params, Connection, OpenFlags, OptionalExtension};
 
 use super::{ExportCorpus, ExportEpisode, ExportError, ExportTask};
-use crate::correct::{correct_task, Engine, RunOptions};
+use crate::correct::RunOptions;
+use crate::index::{correct_task, Engine};
 use crate::model::{Episode, Params, Precision};
 use crate::store::{decode_episode, read_vectors, Row, SegmentFiles, EPISODE_COLUMNS};
 
@@ -165,8 +166,8 @@ impl StoreAtRest {
                 name,
                 &eps,
                 &params,
+                engine,
                 RunOptions {
-                    engine,
                     corpus_version: v,
                     threads,
                     ..RunOptions::default()

@@ -31,8 +31,8 @@
 //! for every rebuild in flight ([`TaskIndex::finish_rebuilds`]).
 
 pub mod agreement;
+pub mod engine;
 pub mod persist;
-pub mod projection;
 pub mod rows;
 
 use std::collections::{HashMap, HashSet};
@@ -45,9 +45,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::correct::exact::{in_band, EpisodeView};
 use crate::correct::matches::Slot;
+pub use crate::correct::projection::{fit_on_sample, Projection};
 use crate::model::Episode;
 use crate::vectors::EmbRef;
-pub use projection::Projection;
+pub use engine::{correct_corpus, correct_task, Engine, EngineKind, DEFAULT_HNSW_TOP_M};
 use rows::{key, with_query, OwnedRows, Rows, SharedL2, VectorTable, QUERY};
 
 /// How the graphs are built and searched. Defaults measured with `urvc-bench agreement`
@@ -843,27 +844,6 @@ fn build_band(params: &IndexParams, table: &VectorTable, frames: Vec<IndexedFram
 /// Fits a projection on an even sample of at most `params.fit_frames` frames of `views`.
 pub fn fit_projection(views: &[EpisodeView<'_>], params: &IndexParams) -> Projection {
     fit_on_sample(views, params.fit_frames, params.proj_dim)
-}
-
-/// The top `out_dim` principal directions of an even sample of at most `fit_frames`
-/// frames of `views` (see [`Projection::fit`]).
-pub fn fit_on_sample(views: &[EpisodeView<'_>], fit_frames: usize, out_dim: usize) -> Projection {
-    let dim = views.first().map_or(0, |v| v.dim);
-    let total: usize = views.iter().map(|v| v.len()).sum();
-    let step = total.div_ceil(fit_frames.max(1)).max(1);
-    let mut sample = Vec::with_capacity(total.div_ceil(step) * dim);
-    let mut i = 0usize;
-    for v in views {
-        for k in 0..v.len() {
-            if i.is_multiple_of(step) {
-                v.embeddings
-                    .slice(k * dim..(k + 1) * dim)
-                    .extend_f32(&mut sample);
-            }
-            i += 1;
-        }
-    }
-    Projection::fit(&sample, dim, out_dim)
 }
 
 /// The episode pairs `(a, b, rows)`, `a < b`, that the `hnsw` engine matches for a task

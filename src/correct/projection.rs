@@ -14,6 +14,8 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatMut, MatRef, Par, Side};
 use serde::{Deserialize, Serialize};
 
+use super::exact::EpisodeView;
+
 /// A centred linear projection `y = B (x − μ)` onto `out_dim` orthonormal directions.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Projection {
@@ -44,7 +46,7 @@ impl Projection {
             return Projection::identity(dim);
         }
         let x = Mat::<f64>::from_fn(n, dim, |i, j| f64::from(rows[i * dim + j]) - mean[j]);
-        let Ok(evd) = crate::correct::refine::covariance(&x).self_adjoint_eigen(Side::Lower) else {
+        let Ok(evd) = super::refine::covariance(&x).self_adjoint_eigen(Side::Lower) else {
             return Projection::identity(dim);
         };
         // Eigenvalues come in non-decreasing order: the last columns are the leading ones.
@@ -101,6 +103,28 @@ impl Projection {
         let dst = MatMut::from_column_major_slice_mut(out, p, n);
         matmul(dst, Accum::Replace, b, x.transpose(), 1.0, Par::Seq);
     }
+}
+
+/// The top `out_dim` principal directions of an even sample of at most `fit_frames`
+/// frames of `views` (see [`Projection::fit`]): the hnsw engine's graphs are built on it,
+/// and the bounds that skip products ([`super::bound`]) fit theirs the same way.
+pub fn fit_on_sample(views: &[EpisodeView<'_>], fit_frames: usize, out_dim: usize) -> Projection {
+    let dim = views.first().map_or(0, |v| v.dim);
+    let total: usize = views.iter().map(|v| v.len()).sum();
+    let step = total.div_ceil(fit_frames.max(1)).max(1);
+    let mut sample = Vec::with_capacity(total.div_ceil(step) * dim);
+    let mut i = 0usize;
+    for v in views {
+        for k in 0..v.len() {
+            if i.is_multiple_of(step) {
+                v.embeddings
+                    .slice(k * dim..(k + 1) * dim)
+                    .extend_f32(&mut sample);
+            }
+            i += 1;
+        }
+    }
+    Projection::fit(&sample, dim, out_dim)
 }
 
 #[cfg(test)]
