@@ -362,7 +362,7 @@ fn matches_of(snap: &Snapshot, id: &str, k: usize) -> Result<Vec<u8>, ApiError> 
             ),
         ));
     }
-    let p = ts.stats.params;
+    let p = ts.stats.task.params;
     let gi = entry.labels.g[k];
     let f = entry.episode.frame(k);
     // Rows of episodes held in f16 are widened here, one at a time, without allocating.
@@ -455,7 +455,7 @@ async fn get_overview(State(s): Shared) -> Result<Response, ApiError> {
         .values()
         .map(|ts| {
             serde_json::json!({
-                "task": ts.task, "episodes": ts.stats.episodes, "frames": ts.stats.frames,
+                "task": ts.task, "episodes": ts.stats.task.episodes, "frames": ts.stats.task.frames,
                 "version": ts.version, "up_to_date": s.corpus.task_settled(&ts.task),
             })
         })

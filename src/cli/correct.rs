@@ -229,12 +229,18 @@ pub fn stats(a: StatsArgs) -> Result<()> {
             }
         }
     }
+    let engine_name = engine.engine().name();
     write_lines(Path::new("-"), |w| {
         for t in &res.tasks {
+            // SPEC's stats, and the engine that computed them, as the service reports it.
+            let stats = urvc::corpus::ServiceStats {
+                engine: Some(engine_name.to_string()),
+                ..urvc::corpus::ServiceStats::of(t.stats.clone())
+            };
             if pretty {
-                serde_json::to_writer_pretty(&mut *w, &t.stats)?;
+                serde_json::to_writer_pretty(&mut *w, &stats)?;
             } else {
-                serde_json::to_writer(&mut *w, &t.stats)?;
+                serde_json::to_writer(&mut *w, &stats)?;
             }
             w.write_all(b"\n")?;
         }

@@ -98,6 +98,37 @@ impl LabelsEntry {
     }
 }
 
+/// A task's stats as the service publishes and records them: SPEC's ([`TaskStats`]) and what
+/// only the service knows — the engine that matched the task, its graphs, how its vectors
+/// are held. The JSON is `TaskStats`'s with these three keys after it.
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct ServiceStats {
+    #[serde(flatten)]
+    pub task: TaskStats,
+    /// `exact` or `hnsw`.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub engine: Option<String>,
+    /// With the hnsw engine: the task's graphs.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub index: Option<crate::index::IndexStats>,
+    /// How the embeddings were held (`engine.vectors`; pinned exports read it back to
+    /// recompute the same labels).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub vectors: Option<Precision>,
+}
+
+impl ServiceStats {
+    /// SPEC's stats, with nothing of the service's yet.
+    pub fn of(task: TaskStats) -> Self {
+        ServiceStats {
+            task,
+            engine: None,
+            index: None,
+            vectors: None,
+        }
+    }
+}
+
 /// One task as of a version.
 #[derive(Debug)]
 pub struct TaskSnapshot {
@@ -105,7 +136,7 @@ pub struct TaskSnapshot {
     /// The corpus version in which this task last changed; its labels and stats carry it.
     pub version: u64,
     pub labels: HashMap<String, Arc<LabelsEntry>>,
-    pub stats: TaskStats,
+    pub stats: ServiceStats,
 }
 
 /// An immutable corpus version: everything a reader needs, consistent by construction.
@@ -488,7 +519,7 @@ struct SavedLabels {
 struct SavedTask {
     task: String,
     version: u64,
-    stats: TaskStats,
+    stats: ServiceStats,
     /// In ingest order.
     labels: Vec<Labels>,
     seqs: Vec<u64>,
@@ -1930,6 +1961,6 @@ fn relabel(
         task: task.to_string(),
         version,
         labels,
-        stats,
+        stats: ServiceStats::of(stats),
     }
 }

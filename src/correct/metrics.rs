@@ -73,16 +73,6 @@ pub struct TaskStats {
     /// Whether the correction is informative (computed by batch runs that ask for it).
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub diagnostics: Option<super::diagnostics::Diagnostics>,
-    /// The engine that matched this task (`exact` or `hnsw`; the service reports it).
-    #[serde(skip_serializing_if = "Option::is_none", default)]
-    pub engine: Option<String>,
-    /// With the hnsw engine: the task's graphs (the service reports them).
-    #[serde(skip_serializing_if = "Option::is_none", default)]
-    pub index: Option<crate::index::IndexStats>,
-    /// How the embeddings were held (`engine.vectors`; the service reports it, pinned
-    /// exports read it back to recompute the same labels).
-    #[serde(skip_serializing_if = "Option::is_none", default)]
-    pub vectors: Option<crate::vectors::Precision>,
 }
 
 /// The key of a coverage threshold: two decimals at least (`0.90`), three when needed.
@@ -435,9 +425,6 @@ pub fn aggregate(
         ground_truth: ground_truth(episodes, spearmans),
         params: *params,
         diagnostics: None,
-        engine: None,
-        index: None,
-        vectors: None,
     }
 }
 

@@ -99,8 +99,6 @@ pub trait PairSource {
     /// The pairs to match among `views` (in ingest order) under `params`; similarities below
     /// `keep` are never kept.
     fn pairs(&self, views: &[EpisodeView<'_>], params: &Params, keep: f64) -> PairList;
-    /// The engine's name as stats report it.
-    fn name(&self) -> &'static str;
 }
 
 /// Every pair of a task's episodes, on all frames: the exact engine.
@@ -113,10 +111,6 @@ impl PairSource for AllPairs {
         (0..n)
             .flat_map(|a| (a + 1..n).map(move |b| (a, b, 0..usize::MAX)))
             .collect()
-    }
-
-    fn name(&self) -> &'static str {
-        "exact"
     }
 }
 
@@ -346,7 +340,6 @@ pub fn correct_task(
         })
         .collect();
     let mut stats = metrics::task_stats(task, &metric_views, params, opts.corpus_version);
-    stats.engine = Some(source.name().to_string());
     if opts.diagnostics {
         let inputs: Vec<diagnostics::EpisodeInput<'_>> = labels
             .iter()

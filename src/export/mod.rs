@@ -179,7 +179,7 @@ impl ExportCorpus {
             tasks
                 .entry(info.task.clone())
                 .or_insert_with(|| ExportTask {
-                    params: ts.stats.params,
+                    params: ts.stats.task.params,
                     episodes: Vec::new(),
                 })
                 .episodes

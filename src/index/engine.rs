@@ -174,10 +174,6 @@ impl PairSource for BandNomination {
         ip.episodes_per_query = ip.episodes_per_query.max(params.top_m.unwrap_or(0));
         candidate_pairs(views, params.tau, keep, &ip, self.switch_frames)
     }
-
-    fn name(&self) -> &'static str {
-        "hnsw"
-    }
 }
 
 /// Corrects every task of a corpus with `engine` (the batch commands' entry): SPEC's labels
