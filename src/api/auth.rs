@@ -10,7 +10,7 @@ use axum::response::{IntoResponse, Response};
 use subtle::ConstantTimeEq;
 
 use super::error::ApiError;
-use super::routes::Shared;
+use super::Shared;
 
 /// Whether `given` equals `token`, in time independent of where they differ (`subtle`; the
 /// lengths may show, which reveals only the token's length).

@@ -17,7 +17,7 @@ use axum::Router;
 use tower_http::cors::{AllowOrigin, CorsLayer};
 
 use super::error::ApiError;
-use super::routes::Shared;
+use super::Shared;
 
 /// Seconds a refused write is told to wait.
 pub const RETRY_AFTER_SECS: u64 = 1;

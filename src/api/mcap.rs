@@ -39,7 +39,7 @@ use crate::model::{is_valid_id, validate, Episode};
 use crate::store::thumbnails::Thumbnails;
 use crate::store::{content_hash, StoreError};
 
-type Shared = State<Arc<AppState>>;
+use super::Shared;
 
 /// The routes of this module: the upload (a write: token required) and the thumbnails.
 pub fn routes(state: Arc<AppState>) -> Router<Arc<AppState>> {

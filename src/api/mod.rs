@@ -55,6 +55,9 @@ pub enum ServeError {
     Encoder(crate::ingest::EncoderError),
 }
 
+/// The state every handler takes: the service's [`AppState`], shared.
+pub(crate) type Shared = axum::extract::State<Arc<AppState>>;
+
 /// What every handler shares.
 pub struct AppState {
     pub corpus: CorpusHandle,

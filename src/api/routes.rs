@@ -18,7 +18,7 @@ use super::AppState;
 use crate::corpus::{PastVersion, Snapshot};
 use crate::model::{parse_episode, InputError, InputErrorKind};
 
-pub(super) type Shared = State<Arc<AppState>>;
+use super::Shared;
 
 /// The service's routes, with the body limit, write auth and error counting.
 pub fn router(state: Arc<AppState>, max_body_bytes: usize) -> Router {

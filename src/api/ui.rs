@@ -30,7 +30,7 @@ use crate::corpus::{PastVersion, Snapshot};
 use crate::correct::exact::{dot_f64, in_band};
 use crate::export::{self, ExportCorpus, ExportError, Format};
 
-type Shared = State<Arc<AppState>>;
+use super::Shared;
 type QueryResult<T> = Result<Query<T>, axum::extract::rejection::QueryRejection>;
 
 /// The routes of this module (read-only; merged into the service's read routes).
