@@ -85,7 +85,7 @@ impl From<StoreError> for ApiError {
     /// store refused the whole request (vectors are fsynced before the one transaction that
     /// makes an episode visible), so nothing of it was stored.
     fn from(s: StoreError) -> Self {
-        if is_storage_full(&s) {
+        if s.is_storage_full() {
             tracing::error!("storage full: {s}");
             return ApiError::new(
                 StatusCode::INSUFFICIENT_STORAGE,
@@ -106,17 +106,7 @@ impl From<StoreError> for ApiError {
 
 /// Whether an I/O error means the file system ran out of space or quota.
 pub fn is_disk_full(e: &std::io::Error) -> bool {
-    matches!(e.raw_os_error(), Some(libc::ENOSPC | libc::EDQUOT))
-}
-
-/// Whether a store error means the file system ran out of space or quota: `ENOSPC` /
-/// `EDQUOT` from a file write, or SQLite's `SQLITE_FULL` (its own mapping of the same).
-pub fn is_storage_full(e: &StoreError) -> bool {
-    match e {
-        StoreError::Io { source, .. } => is_disk_full(source),
-        StoreError::Sql(q) => q.sqlite_error_code() == Some(rusqlite::ErrorCode::DiskFull),
-        _ => false,
-    }
+    crate::store::is_disk_full(e)
 }
 
 impl IntoResponse for ApiError {

@@ -443,13 +443,15 @@ fn matches_of(snap: &Snapshot, id: &str, k: usize) -> Result<Vec<u8>, ApiError> 
 async fn get_overview(State(s): Shared) -> Result<Response, ApiError> {
     let snap = s.corpus.latest();
     let t = s.corpus.telemetry();
-    let dir = s.data_dir.clone();
     // Ingest rate from the store's version log: episodes acknowledged in the last minute and
     // the last ten minutes (the log is the durable truth, and survives restarts).
-    let rate = tokio::task::spawn_blocking(move || ingest_counts(&dir))
-        .await
-        .map_err(internal)?
-        .unwrap_or_default();
+    let state = Arc::clone(&s);
+    let rate = tokio::task::spawn_blocking(move || {
+        state.history.lock().ok().and_then(|h| ingest_counts(&h))
+    })
+    .await
+    .map_err(internal)?
+    .unwrap_or_default();
     let tasks: Vec<serde_json::Value> = snap
         .tasks
         .values()
@@ -474,26 +476,17 @@ async fn get_overview(State(s): Shared) -> Result<Response, ApiError> {
     Ok(axum::Json(body).into_response())
 }
 
-/// Episodes ingested in the last 60 s and the last 600 s, from the versions table.
-fn ingest_counts(dir: &std::path::Path) -> Option<(f64, f64)> {
-    let conn = rusqlite::Connection::open_with_flags(
-        dir.join("urvc.db"),
-        rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY | rusqlite::OpenFlags::SQLITE_OPEN_NO_MUTEX,
-    )
-    .ok()?;
+/// Episodes ingested in the last 60 s and the last 600 s.
+fn ingest_counts(history: &crate::store::HistoryReader) -> Option<(f64, f64)> {
     let now = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .ok()?
         .as_millis() as i64;
-    let count = |since: i64| -> Option<f64> {
-        conn.query_row(
-            "SELECT COALESCE(SUM(json_array_length(episodes)), 0) FROM versions
-             WHERE op = 'ingest' AND at_ms >= ?1",
-            [since],
-            |r| r.get::<_, i64>(0),
-        )
-        .ok()
-        .map(|n| n as f64)
+    let count = |since: i64| {
+        history
+            .episodes_ingested_since(since)
+            .ok()
+            .map(|n| n as f64)
     };
     Some((count(now - 60_000)?, count(now - 600_000)?))
 }

@@ -15,13 +15,10 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use rusqlite::{params, Connection, OpenFlags, OptionalExtension};
-
 use super::{ExportCorpus, ExportEpisode, ExportError, ExportTask};
 use crate::correct::RunOptions;
 use crate::index::{correct_task, Engine};
 use crate::model::{Episode, Params, Precision};
-use crate::store::{decode_episode, read_vectors, Row, SegmentFiles, EPISODE_COLUMNS};
 
 fn store_err(dir: &Path, message: impl std::fmt::Display) -> ExportError {
     ExportError::Store {
@@ -30,43 +27,29 @@ fn store_err(dir: &Path, message: impl std::fmt::Display) -> ExportError {
     }
 }
 
-/// A read-only view of a data directory's store.
+/// A read-only view of a data directory's store, for exports.
 pub struct StoreAtRest {
-    dir: PathBuf,
-    conn: Connection,
+    store: crate::store::at_rest::StoreAtRest,
 }
 
 impl StoreAtRest {
     /// Opens `dir/urvc.db` read-only; a directory without one is a clear error.
     pub fn open(dir: &Path) -> Result<Self, ExportError> {
-        let db = dir.join("urvc.db");
-        if !db.is_file() {
-            return Err(store_err(
+        let store = crate::store::at_rest::StoreAtRest::open(dir).map_err(|e| match e {
+            crate::store::StoreError::Corrupt(m) if m.starts_with("no urvc.db") => store_err(
                 dir,
                 "no urvc.db here: is this the --data-dir of a urvc serve?",
-            ));
-        }
-        let conn = Connection::open_with_flags(
-            &db,
-            OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
-        )
-        .map_err(|e| store_err(dir, e))?;
-        conn.busy_timeout(std::time::Duration::from_secs(5))
-            .map_err(|e| store_err(dir, e))?;
-        Ok(StoreAtRest {
-            dir: dir.to_path_buf(),
-            conn,
-        })
+            ),
+            other => store_err(dir, other),
+        })?;
+        Ok(StoreAtRest { store })
     }
 
     /// The latest committed corpus version (0 for an empty store).
     pub fn latest_version(&self) -> Result<u64, ExportError> {
-        self.conn
-            .query_row("SELECT COALESCE(MAX(version), 0) FROM versions", [], |r| {
-                r.get::<_, i64>(0)
-            })
-            .map(|v| v as u64)
-            .map_err(|e| store_err(&self.dir, e))
+        self.store
+            .latest_version()
+            .map_err(|e| store_err(self.store.dir(), e))
     }
 
     /// The corpus at `version` (default the latest), of `task` only when given, corrected
@@ -78,61 +61,33 @@ impl StoreAtRest {
         task: Option<&str>,
         threads: usize,
     ) -> Result<ExportCorpus, ExportError> {
-        let dir = self.dir.clone();
-        let err = |e: rusqlite::Error| store_err(&dir, e);
-        // One read transaction: every query sees the same committed state.
-        let tx = self.conn.unchecked_transaction().map_err(err)?;
-        let latest: u64 = tx
-            .query_row("SELECT COALESCE(MAX(version), 0) FROM versions", [], |r| {
-                r.get::<_, i64>(0)
-            })
-            .map_err(err)? as u64;
-        let v = version.unwrap_or(latest);
-        if v > latest {
-            return Err(ExportError::UnknownVersion { asked: v, latest });
+        let dir: PathBuf = self.store.dir().to_path_buf();
+        let at = self
+            .store
+            .at_version(version, task)
+            .map_err(|e| store_err(&dir, e))?;
+        let v = at.version;
+        if v > at.latest {
+            return Err(ExportError::UnknownVersion {
+                asked: v,
+                latest: at.latest,
+            });
         }
-        let rows: Vec<Row> = {
-            let mut stmt = tx
-                .prepare(&format!(
-                    "SELECT {EPISODE_COLUMNS} FROM episodes
-                     WHERE version_added <= ?1 AND (version_deleted IS NULL OR version_deleted > ?1)
-                     ORDER BY seq"
-                ))
-                .map_err(err)?;
-            let it = stmt
-                .query_map(params![v as i64], Row::from_sql)
-                .map_err(err)?;
-            it.collect::<Result<_, _>>().map_err(err)?
-        };
-        let rows: Vec<Row> = rows
-            .into_iter()
-            .filter(|r| task.is_none_or(|t| r.task == t))
-            .collect();
         if let Some(t) = task {
-            if rows.is_empty() {
+            if at.rows.is_empty() {
                 return Err(ExportError::UnknownTask(t.to_string()));
             }
         }
         let mut params_of: HashMap<String, (Params, Engine, Precision)> = HashMap::new();
-        for r in &rows {
-            if params_of.contains_key(&r.task) {
-                continue;
-            }
-            let stats: Option<String> = tx
-                .query_row(
-                    "SELECT stats FROM stats_history WHERE task = ?1 AND version <= ?2
-                     ORDER BY version DESC LIMIT 1",
-                    params![r.task, v as i64],
-                    |row| row.get(0),
-                )
-                .optional()
-                .map_err(err)?;
-            let stats = stats.and_then(|s| serde_json::from_str::<serde_json::Value>(&s).ok());
+        for (name, recorded) in &at.stats {
+            let stats = recorded
+                .as_deref()
+                .and_then(|s| serde_json::from_str::<serde_json::Value>(s).ok());
             let params = stats
                 .as_ref()
                 .and_then(|s| serde_json::from_value::<Params>(s.get("params")?.clone()).ok())
                 .ok_or_else(|| ExportError::NoParams {
-                    task: r.task.clone(),
+                    task: name.clone(),
                     version: v,
                 })?;
             // As the service held the vectors (recorded since the setting; f32 before it).
@@ -140,18 +95,19 @@ impl StoreAtRest {
                 .as_ref()
                 .and_then(|s| serde_json::from_value::<Precision>(s.get("vectors")?.clone()).ok())
                 .unwrap_or_default();
-            params_of.insert(r.task.clone(), (params, engine_of(stats.as_ref()), vectors));
+            params_of.insert(name.clone(), (params, engine_of(stats.as_ref()), vectors));
         }
-        drop(tx);
-        let mut files = SegmentFiles::new(&self.dir.join("segments"));
+        let mut files = self.store.segments();
         let mut bytes = Vec::new();
-        let mut episodes = Vec::with_capacity(rows.len());
-        let mut order = Vec::with_capacity(rows.len());
-        for row in rows {
+        let mut episodes = Vec::with_capacity(at.rows.len());
+        let mut order = Vec::with_capacity(at.rows.len());
+        for row in &at.rows {
             order.push(row.id.clone());
             let vectors = params_of.get(&row.task).map_or(Precision::F32, |p| p.2);
             episodes.push(
-                self.read_episode(row, &mut files, &mut bytes)?
+                self.store
+                    .read_episode(row, &mut files, &mut bytes)
+                    .map_err(|e| store_err(&dir, e))?
                     .with_precision(vectors),
             );
         }
@@ -197,30 +153,6 @@ impl StoreAtRest {
             tasks,
             order,
         })
-    }
-
-    /// Reads one row's vectors from its segment and checks the episode against its hash.
-    /// `bytes` is a buffer reused across rows.
-    fn read_episode(
-        &self,
-        row: Row,
-        files: &mut SegmentFiles,
-        bytes: &mut Vec<u8>,
-    ) -> Result<Episode, ExportError> {
-        let bad = |what: &str| {
-            store_err(
-                &self.dir,
-                format!("episode {:?} (seq {}): {what}", row.id, row.seq),
-            )
-        };
-        let bytes = read_vectors(files, &row, bytes).map_err(|e| {
-            bad(&format!(
-                "reading its vectors from {}: {e}",
-                files.path(row.segment).display()
-            ))
-        })?;
-        let episode = decode_episode(&row, bytes).map_err(bad)?;
-        Ok(episode)
     }
 }
 

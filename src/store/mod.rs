@@ -10,6 +10,7 @@
 //!
 //! Calls here block (fsync, SQLite): the service calls them from its writer thread only.
 
+pub mod at_rest;
 pub mod segment;
 pub mod thumbnails;
 
@@ -42,6 +43,23 @@ pub enum StoreError {
     Corrupt(String),
     #[error("data directory {0} is in use by another urvc process")]
     Locked(PathBuf),
+}
+
+impl StoreError {
+    /// Whether the file system ran out of space or quota: `ENOSPC` / `EDQUOT` from a file
+    /// write, or SQLite's `SQLITE_FULL` (its own mapping of the same).
+    pub fn is_storage_full(&self) -> bool {
+        match self {
+            StoreError::Io { source, .. } => is_disk_full(source),
+            StoreError::Sql(q) => q.sqlite_error_code() == Some(rusqlite::ErrorCode::DiskFull),
+            _ => false,
+        }
+    }
+}
+
+/// Whether an I/O error means the file system ran out of space or quota.
+pub fn is_disk_full(e: &std::io::Error) -> bool {
+    matches!(e.raw_os_error(), Some(libc::ENOSPC | libc::EDQUOT))
 }
 
 /// An episode as the store holds it, with its place in the corpus history.
@@ -499,6 +517,17 @@ impl HistoryReader {
         )?;
         let rows = stmt.query_map(params![task, limit as i64], |r| r.get::<_, String>(0))?;
         Ok(rows.collect::<Result<_, _>>()?)
+    }
+
+    /// Episodes ingested since `since_ms` (milliseconds since the Unix epoch), from the
+    /// versions table.
+    pub fn episodes_ingested_since(&self, since_ms: i64) -> Result<u64, StoreError> {
+        Ok(self.conn.query_row(
+            "SELECT COALESCE(SUM(json_array_length(episodes)), 0) FROM versions
+             WHERE op = 'ingest' AND at_ms >= ?1",
+            [since_ms],
+            |r| r.get::<_, i64>(0),
+        )? as u64)
     }
 
     /// Whether `task` has ever had stats recorded.
