@@ -409,17 +409,17 @@ fn matches_of(snap: &Snapshot, id: &str, k: usize) -> Result<Vec<u8>, ApiError> 
     }
     // Most similar first; the sort is stable, so ties keep ingest order.
     reps.sort_by(|a, b| b.similarity.total_cmp(&a.similarity));
-    let cap = p.top_m.unwrap_or(usize::MAX);
-    let mut used = 0usize;
-    let mut sum = 0.0;
-    for r in reps.iter_mut() {
-        if r.kept && used < cap {
-            r.used = true;
-            used += 1;
-            sum += r.g;
-        }
+    // Sorted most similar first, the kept ones (≥ ρ) are a prefix.
+    let reach = reps.iter().take_while(|r| r.kept).count();
+    let (corrected, used) = crate::correct::matches::corrected_from_ranked(
+        gi,
+        reach,
+        p.top_m,
+        reps.iter().map(|r| r.g),
+    );
+    for r in reps.iter_mut().take(used) {
+        r.used = true;
     }
-    let corrected = if used == 0 { gi } else { sum / used as f64 };
     let body = serde_json::json!({
         "episode_id": id,
         "task": info.task,

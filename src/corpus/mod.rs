@@ -35,7 +35,7 @@ use crate::correct::exact::{
     match_pair_rows_wanted, nomination_margin, score_deferred, EpisodeView, MatchParams,
     PairMatches, PairScratch, Rep, Wanted, NOT_DEFERRED,
 };
-use crate::correct::matches::Slot;
+use crate::correct::matches::{corrected_from_ranked, Slot};
 use crate::correct::metrics::{self, TaskStats};
 use crate::index::{Candidate, Engine, TaskIndex, ToIndex};
 use crate::model::{
@@ -1798,21 +1798,15 @@ fn relabel(
                     };
                     let mut exact = |id| exact_sim(ids, &vectors, (*slot, k_), id);
                     debug_assert!(rows.best_is_exact(k_, &mut exact), "slot {slot} frame {k}");
-                    // `used_matches`: those reaching ρ (a prefix, the list being sorted),
-                    // at most m of them; `corrected`: their mean time label, summed in
-                    // that order, or the frame's own time label when there is none. Lists
+                    // The list is sorted, so those reaching ρ are a prefix of it. Lists
                     // never hold a deleted episode's entries ([`TaskState::forget`]).
                     let reach = rows.reach(k_, params.rho, &mut exact);
-                    let n = params.top_m.map_or(reach, |m| reach.min(m));
-                    let corrected = if n == 0 {
-                        own[k_]
-                    } else {
-                        rows.ids(k_)
-                            .take(n)
-                            .map(|id| ids.time_label(id))
-                            .sum::<f64>()
-                            / n as f64
-                    };
+                    let (corrected, n) = corrected_from_ranked(
+                        own[k_],
+                        reach,
+                        params.top_m,
+                        rows.ids(k_).map(|id| ids.time_label(id)),
+                    );
                     FrameUpdate {
                         k,
                         corrected,

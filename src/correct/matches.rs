@@ -138,14 +138,34 @@ pub fn used_matches(
     used
 }
 
-/// Corrected progress of a frame: the mean time label of its used matches, or its own time
-/// label when it has none (SPEC §2). `g_of(slot, k)` gives a match's time label.
-pub fn corrected(own_g: f64, used: &[Match], g_of: impl Fn(Slot, u32) -> f64) -> f64 {
-    if used.is_empty() {
-        own_g
-    } else {
-        used.iter().map(|m| g_of(m.episode, m.k)).sum::<f64>() / used.len() as f64
+/// SPEC §2's corrected progress, the one place it is computed: `labels` are the time labels
+/// of a frame's matches, most similar first (ties broken), of which the first `reach` reach
+/// ρ; the frame uses the first `min(reach, m)` and its corrected progress is their mean,
+/// summed in that order, or its own time label `own_g` when it uses none. Returns it and how
+/// many it used. The batch engine, the service's writer and the matches view call this.
+pub fn corrected_from_ranked(
+    own_g: f64,
+    reach: usize,
+    top_m: Option<usize>,
+    labels: impl Iterator<Item = f64>,
+) -> (f64, usize) {
+    let n = top_m.map_or(reach, |m| reach.min(m));
+    if n == 0 {
+        return (own_g, 0);
     }
+    (labels.take(n).sum::<f64>() / n as f64, n)
+}
+
+/// Corrected progress of a frame from the matches it uses (SPEC §2): see
+/// [`corrected_from_ranked`]. `g_of(slot, k)` gives a match's time label.
+pub fn corrected(own_g: f64, used: &[Match], g_of: impl Fn(Slot, u32) -> f64) -> f64 {
+    corrected_from_ranked(
+        own_g,
+        used.len(),
+        None,
+        used.iter().map(|m| g_of(m.episode, m.k)),
+    )
+    .0
 }
 
 /// The matches a frame uses under `params`, options beyond the paper included: those reaching
