@@ -19,7 +19,7 @@
 //! similar episodes. A query asks each overlapping band for `c` neighbours (`c` = episodes
 //! wanted per query frame) and doubles that until it has seen `c` distinct live episodes, the
 //! bands are exhausted, or the farthest neighbours can no longer reach the keep threshold (a
-//! projected distance bounds the similarity from above, see [`projection`]).
+//! projected distance bounds the similarity from above, see [`crate::correct::projection`]).
 //!
 //! Deletion: hnsw_rs cannot delete. A deleted episode's points stay in the graphs as
 //! tombstones, filtered out of every result; a band whose dead share passes

@@ -146,7 +146,7 @@ impl StoreAtRest {
         decode_episode(row, read).map_err(|e| bad(e.to_string()))
     }
 
-    /// The segment files of this store, for [`Self::read_episode`].
+    /// The segment files of this store, for reading episodes from.
     pub fn segments(&self) -> SegmentFiles {
         SegmentFiles::new(&self.dir.join("segments"))
     }

@@ -1,0 +1,386 @@
+//! Validation: an episode record as it arrives becomes an [`Episode`] (embeddings decoded
+//! and L2-normalised, frame indices checked), or an [`InputError`] that names what is wrong.
+
+use super::*;
+
+/// Whether `id` is 1–128 characters of `[A-Za-z0-9._:-]` (SPEC §4), and not only dots:
+/// `.` and `..` are path segments that HTTP clients resolve away (RFC 3986 §5.2.4), so such
+/// an episode could not be addressed as `/v1/episodes/{id}`.
+pub fn is_valid_id(id: &str) -> bool {
+    !id.is_empty()
+        && id.len() <= MAX_ID_LEN
+        && !id.bytes().all(|b| b == b'.')
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b':' | b'-'))
+}
+
+/// Parses one episode from JSON text and validates it.
+pub fn parse_episode(text: &str) -> Result<Episode, InputError> {
+    let record: EpisodeRecord = serde_json::from_str(text).map_err(|e| json_error(text, &e))?;
+    validate(record)
+}
+
+/// Turns a serde error into an [`InputError`], naming the episode if its id can still be read.
+fn json_error(text: &str, err: &serde_json::Error) -> InputError {
+    #[derive(Deserialize)]
+    struct IdOnly {
+        episode_id: Option<serde_json::Value>,
+    }
+    let msg = err.to_string();
+    let kind = if msg.starts_with("unknown field") {
+        InputErrorKind::UnknownField
+    } else if msg.starts_with("missing field") {
+        InputErrorKind::MissingField
+    } else {
+        InputErrorKind::BadJson
+    };
+    let mut e = InputError::new(kind, msg);
+    if let Ok(IdOnly {
+        episode_id: Some(serde_json::Value::String(id)),
+    }) = serde_json::from_str::<IdOnly>(text)
+    {
+        e = e.episode(&id);
+    }
+    e
+}
+
+/// Validates a record: id, task, embeddings (decoded and L2-normalised), frame indices,
+/// recording length and ground-truth progress.
+pub fn validate(record: EpisodeRecord) -> Result<Episode, InputError> {
+    let id = record.episode_id;
+    let with_ep = |e: InputError| e.episode(&id);
+    if !is_valid_id(&id) {
+        return Err(with_ep(
+            InputError::new(
+                InputErrorKind::BadId,
+                "must be 1–128 characters of A-Z a-z 0-9 . _ : -, not only dots",
+            )
+            .field("episode_id"),
+        ));
+    }
+    let task = record.task.unwrap_or_else(|| DEFAULT_TASK.to_string());
+    if task.is_empty() || task.len() > 256 || task.chars().any(char::is_control) {
+        return Err(with_ep(
+            InputError::new(
+                InputErrorKind::BadTask,
+                "must be 1–256 characters with no control characters",
+            )
+            .field("task"),
+        ));
+    }
+    let (dim, mut embeddings) = match (record.embeddings, record.embeddings_b64) {
+        (Some(_), Some(_)) => {
+            return Err(with_ep(
+                InputError::new(
+                    InputErrorKind::BadEncoding,
+                    "give either `embeddings` or `embeddings_b64`, not both",
+                )
+                .field("embeddings_b64"),
+            ))
+        }
+        (None, None) => {
+            return Err(with_ep(
+                InputError::new(
+                    InputErrorKind::MissingField,
+                    "missing: give `embeddings` (nested arrays) or `embeddings_b64` with `dtype` and `dim`",
+                )
+                .field("embeddings"),
+            ))
+        }
+        (Some(rows), None) => {
+            if record.dtype.is_some() || record.dim.is_some() {
+                let f = if record.dtype.is_some() { "dtype" } else { "dim" };
+                return Err(with_ep(
+                    InputError::new(
+                        InputErrorKind::BadEncoding,
+                        "only goes with `embeddings_b64`",
+                    )
+                    .field(f),
+                ));
+            }
+            flatten_rows(rows).map_err(with_ep)?
+        }
+        (None, Some(b64)) => {
+            decode_b64(&b64, record.dtype.as_deref(), record.dim).map_err(with_ep)?
+        }
+    };
+    let n = embeddings.len() / dim.max(1);
+    if n == 0 {
+        return Err(with_ep(
+            InputError::new(
+                InputErrorKind::EmptyEpisode,
+                "an episode needs at least one frame",
+            )
+            .field("embeddings"),
+        ));
+    }
+    normalise_rows(&mut embeddings, dim).map_err(with_ep)?;
+
+    let frame_index = match record.frame_index {
+        None => (0..n as u64).collect(),
+        Some(fi) => {
+            if fi.len() != n {
+                return Err(with_ep(
+                    InputError::new(
+                        InputErrorKind::BadFrameIndex,
+                        format!("has {} entries but there are {n} embeddings", fi.len()),
+                    )
+                    .field("frame_index"),
+                ));
+            }
+            if let Some(k) = (1..n).find(|&k| fi[k] <= fi[k - 1]) {
+                return Err(with_ep(
+                    InputError::new(
+                        InputErrorKind::BadFrameIndex,
+                        format!(
+                            "must be strictly increasing, but {} follows {}",
+                            fi[k],
+                            fi[k - 1]
+                        ),
+                    )
+                    .field("frame_index")
+                    .frame(k),
+                ));
+            }
+            fi
+        }
+    };
+    let last = frame_index[n - 1];
+    let num_frames = match record.num_frames {
+        None => last + 1,
+        Some(t) => {
+            if t <= last {
+                return Err(with_ep(
+                    InputError::new(
+                        InputErrorKind::BadNumFrames,
+                        format!("is {t} but must exceed the largest frame_index, {last}"),
+                    )
+                    .field("num_frames"),
+                ));
+            }
+            t
+        }
+    };
+    if let Some(p) = &record.progress_true {
+        if p.len() != n {
+            return Err(with_ep(
+                InputError::new(
+                    InputErrorKind::BadProgress,
+                    format!("has {} entries but there are {n} embeddings", p.len()),
+                )
+                .field("progress_true"),
+            ));
+        }
+        if let Some(k) = p.iter().position(|v| !v.is_finite()) {
+            return Err(with_ep(
+                InputError::new(InputErrorKind::BadProgress, "is not a finite number")
+                    .field("progress_true")
+                    .frame(k),
+            ));
+        }
+    }
+    Ok(Episode {
+        id,
+        task,
+        dim,
+        embeddings: Embeddings::F32(embeddings),
+        frame_index,
+        num_frames,
+        progress_true: record.progress_true,
+        meta: record.meta,
+    })
+}
+
+fn flatten_rows(rows: Vec<Vec<f32>>) -> Result<(usize, Vec<f32>), InputError> {
+    let dim = rows.first().map_or(0, Vec::len);
+    if rows.is_empty() {
+        return Ok((0, Vec::new()));
+    }
+    if dim == 0 {
+        return Err(
+            InputError::new(InputErrorKind::BadEmbedding, "is an empty vector")
+                .field("embeddings")
+                .frame(0),
+        );
+    }
+    let mut flat = Vec::with_capacity(rows.len() * dim);
+    for (k, row) in rows.into_iter().enumerate() {
+        if row.len() != dim {
+            return Err(InputError::new(
+                InputErrorKind::DimensionMismatch,
+                format!(
+                    "has dimension {} but frame 0 has {dim}: expected dimension {dim}",
+                    row.len()
+                ),
+            )
+            .field("embeddings")
+            .frame(k));
+        }
+        flat.extend_from_slice(&row);
+    }
+    Ok((dim, flat))
+}
+
+fn decode_b64(
+    b64: &str,
+    dtype: Option<&str>,
+    dim: Option<usize>,
+) -> Result<(usize, Vec<f32>), InputError> {
+    let dim = match dim {
+        Some(d) if d > 0 => d,
+        Some(_) => {
+            return Err(
+                InputError::new(InputErrorKind::BadEncoding, "must be at least 1").field("dim"),
+            )
+        }
+        None => {
+            return Err(InputError::new(
+                InputErrorKind::MissingField,
+                "missing: `embeddings_b64` needs `dim`",
+            )
+            .field("dim"))
+        }
+    };
+    let width = match dtype {
+        Some("f32") => 4,
+        Some("f16") => 2,
+        Some(other) => {
+            return Err(InputError::new(
+                InputErrorKind::BadEncoding,
+                format!("is {other:?}; expected \"f32\" or \"f16\""),
+            )
+            .field("dtype"))
+        }
+        None => {
+            return Err(InputError::new(
+                InputErrorKind::MissingField,
+                "missing: `embeddings_b64` needs `dtype` (\"f32\" or \"f16\")",
+            )
+            .field("dtype"))
+        }
+    };
+    let bytes = base64::engine::general_purpose::STANDARD
+        .decode(b64.trim())
+        .map_err(|e| {
+            InputError::new(InputErrorKind::BadEncoding, format!("is not base64: {e}"))
+                .field("embeddings_b64")
+        })?;
+    // A hostile `dim` must not overflow (in release a wrapped 0 would divide by zero).
+    let Some(row_bytes) = usize::checked_mul(width, dim) else {
+        return Err(InputError::new(
+            InputErrorKind::DimensionMismatch,
+            format!("is {dim}; a row of that many values cannot exist"),
+        )
+        .field("dim"));
+    };
+    if bytes.len() % row_bytes != 0 {
+        return Err(InputError::new(
+            InputErrorKind::DimensionMismatch,
+            format!(
+                "holds {} bytes, not a whole number of {dim}-dimensional {} rows ({row_bytes} bytes each)",
+                bytes.len(),
+                dtype.unwrap_or_default()
+            ),
+        )
+        .field("embeddings_b64"));
+    }
+    let values: Vec<f32> = if width == 4 {
+        bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
+    } else {
+        bytes
+            .chunks_exact(2)
+            .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect()
+    };
+    Ok((dim, values))
+}
+
+/// L2-normalises each row in place; refuses non-finite components and near-zero rows.
+fn normalise_rows(flat: &mut [f32], dim: usize) -> Result<(), InputError> {
+    for (k, row) in flat.chunks_exact_mut(dim).enumerate() {
+        if let Some(c) = row.iter().position(|v| !v.is_finite()) {
+            return Err(InputError::new(
+                InputErrorKind::BadEmbedding,
+                format!("component {c} is {} (not finite)", row[c]),
+            )
+            .field("embeddings")
+            .frame(k));
+        }
+        let norm = row
+            .iter()
+            .map(|&v| f64::from(v) * f64::from(v))
+            .sum::<f64>()
+            .sqrt();
+        if norm < MIN_NORM {
+            return Err(InputError::new(
+                InputErrorKind::BadEmbedding,
+                format!("is a zero vector (norm {norm:e} < 1e-12)"),
+            )
+            .field("embeddings")
+            .frame(k));
+        }
+        for v in row.iter_mut() {
+            *v = (f64::from(*v) / norm) as f32;
+        }
+    }
+    Ok(())
+}
+
+/// Reads JSON Lines episodes, validating each and refusing duplicate ids and, within a task,
+/// a dimension that differs from the task's first episode. Blank lines are skipped.
+/// Episodes come back in file order, which is their ingest order.
+pub fn read_jsonl<R: BufRead>(reader: R) -> Result<Vec<Episode>, ReadError> {
+    let mut episodes = Vec::new();
+    let mut seen: HashMap<String, usize> = HashMap::new();
+    let mut task_dim: HashMap<String, (usize, String)> = HashMap::new();
+    for (i, line) in reader.lines().enumerate() {
+        let lineno = i + 1;
+        let line = line.map_err(|e| ReadError::Io(lineno, e))?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let ep = parse_episode(&line).map_err(|e| ReadError::Input(e.at_line(lineno)))?;
+        if let Some(first) = seen.get(&ep.id) {
+            return Err(ReadError::Input(
+                InputError::new(
+                    InputErrorKind::DuplicateEpisode,
+                    format!("duplicate episode_id; first seen on line {first}"),
+                )
+                .episode(&ep.id)
+                .field("episode_id")
+                .at_line(lineno),
+            ));
+        }
+        check_task_dim(&mut task_dim, &ep).map_err(|e| ReadError::Input(e.at_line(lineno)))?;
+        seen.insert(ep.id.clone(), lineno);
+        episodes.push(ep);
+    }
+    Ok(episodes)
+}
+
+/// Refuses `ep` if its task already has episodes of another dimension; records it otherwise.
+pub fn check_task_dim(
+    task_dim: &mut HashMap<String, (usize, String)>,
+    ep: &Episode,
+) -> Result<(), InputError> {
+    match task_dim.get(&ep.task) {
+        Some((d, first)) if *d != ep.dim => Err(InputError::new(
+            InputErrorKind::DimensionMismatch,
+            format!(
+                "has dimension {} but task {:?} has dimension {d} (from episode {first:?}): expected dimension {d}",
+                ep.dim, ep.task
+            ),
+        )
+        .episode(&ep.id)
+        .field("embeddings")),
+        Some(_) => Ok(()),
+        None => {
+            task_dim.insert(ep.task.clone(), (ep.dim, ep.id.clone()));
+            Ok(())
+        }
+    }
+}
