@@ -275,126 +275,10 @@ impl Config {
     }
 
     fn apply_env(&mut self, env: impl Fn(&str) -> Option<String>) -> Result<(), ConfigError> {
-        fn parse<T: std::str::FromStr>(var: &str, value: &str) -> Result<T, ConfigError>
-        where
-            T::Err: std::fmt::Display,
-        {
-            value.trim().parse().map_err(|e: T::Err| ConfigError::Env {
-                var: var.into(),
-                value: value.into(),
-                message: e.to_string(),
-            })
-        }
-        let m = &mut self.mcap;
-        if let Some(v) = env("URVC_MAX_RECORDING_BYTES") {
-            m.max_recording_bytes = parse("URVC_MAX_RECORDING_BYTES", &v)?;
-        }
-        if let Some(v) = env("URVC_TOPICS") {
-            m.topics = v
-                .split(',')
-                .map(str::trim)
-                .filter(|t| !t.is_empty())
-                .map(String::from)
-                .collect();
-        }
-        if let Some(v) = env("URVC_FPS") {
-            m.fps = parse("URVC_FPS", &v)?;
-        }
-        if let Some(v) = env("URVC_THUMBNAIL_SIZE") {
-            m.thumbnail_size = parse("URVC_THUMBNAIL_SIZE", &v)?;
-        }
-        if let Some(v) = env("URVC_MODEL").filter(|v| !v.trim().is_empty()) {
-            match &mut self.encoder {
-                Some(enc) => enc.model = PathBuf::from(v),
-                None => self.encoder = Some(EncoderConfig::new(v)),
+        for (var, set) in ENV {
+            if let Some(v) = env(var) {
+                set(self, var, v)?;
             }
-        }
-        if let Some(v) = env("URVC_ORT_LIB").filter(|v| !v.trim().is_empty()) {
-            match &mut self.encoder {
-                Some(enc) => enc.ort_lib = Some(PathBuf::from(v)),
-                None => {
-                    return Err(ConfigError::Env {
-                        var: "URVC_ORT_LIB".into(),
-                        value: v,
-                        message: "no image encoder is configured: set URVC_MODEL or an [encoder] section with `model`".into(),
-                    })
-                }
-            }
-        }
-        let s = &mut self.server;
-        let e = &mut self.engine;
-        if let Some(v) = env("URVC_LISTEN") {
-            s.listen = v;
-        }
-        if let Some(v) = env("URVC_DATA_DIR") {
-            s.data_dir = PathBuf::from(v);
-        }
-        if let Some(v) = env("URVC_MAX_BODY_BYTES") {
-            s.max_body_bytes = parse("URVC_MAX_BODY_BYTES", &v)?;
-        }
-        if let Some(v) = env("URVC_TOKEN") {
-            s.token = (!v.is_empty()).then_some(v);
-        }
-        if let Some(v) = env("URVC_KEEP_VERSIONS") {
-            s.keep_versions = parse("URVC_KEEP_VERSIONS", &v)?;
-        }
-        if let Some(v) = env("URVC_DIAGNOSTICS") {
-            s.diagnostics = parse("URVC_DIAGNOSTICS", &v)?;
-        }
-        if let Some(v) = env("URVC_DIAGNOSTICS_MAX_EPISODES") {
-            s.diagnostics_max_episodes = parse("URVC_DIAGNOSTICS_MAX_EPISODES", &v)?;
-        }
-        if let Some(v) = env("URVC_AUTH_READ") {
-            s.auth_read = parse("URVC_AUTH_READ", &v)?;
-        }
-        if let Some(v) = env("URVC_MAX_QUEUED_WRITES") {
-            s.max_queued_writes = parse("URVC_MAX_QUEUED_WRITES", &v)?;
-        }
-        if let Some(v) = env("URVC_CORS_ORIGINS") {
-            s.cors_origins = v
-                .split(',')
-                .map(str::trim)
-                .filter(|o| !o.is_empty())
-                .map(String::from)
-                .collect();
-        }
-        if let Some(v) = env("URVC_ENGINE") {
-            e.kind = parse("URVC_ENGINE", &v)?;
-        }
-        if let Some(v) = env("URVC_AUTO_SWITCH_FRAMES") {
-            e.auto_switch_frames = parse("URVC_AUTO_SWITCH_FRAMES", &v)?;
-        }
-        if let Some(v) = env("URVC_CHECKPOINT_EVERY") {
-            e.checkpoint_every = parse("URVC_CHECKPOINT_EVERY", &v)?;
-        }
-        if let Some(v) = env("URVC_TAU") {
-            e.tau = parse("URVC_TAU", &v)?;
-        }
-        if let Some(v) = env("URVC_RHO") {
-            e.rho = parse("URVC_RHO", &v)?;
-        }
-        if let Some(v) = env("URVC_TOP_M") {
-            let t = v.trim();
-            e.top_m = if t.is_empty() || t.eq_ignore_ascii_case("none") {
-                None
-            } else {
-                Some(parse("URVC_TOP_M", t)?)
-            };
-        }
-        if let Some(v) = env("URVC_HORIZON") {
-            e.horizon = parse("URVC_HORIZON", &v)?;
-        }
-        if let Some(v) = env("URVC_POSITIVE_FRAC") {
-            e.positive_frac = parse("URVC_POSITIVE_FRAC", &v)?;
-        }
-        if let Some(v) = env("URVC_THREADS") {
-            e.threads = parse("URVC_THREADS", &v)?;
-        }
-        if let Some(v) = env("URVC_BOUND_DIM") {
-            e.bound_dim = parse("URVC_BOUND_DIM", &v)?;
-        }
-        if let Some(v) = env("URVC_VECTORS") {
-            e.vectors = parse("URVC_VECTORS", &v)?;
         }
         Ok(())
     }
@@ -509,6 +393,141 @@ impl Config {
         }
         toml::to_string(&c).unwrap_or_else(|e| format!("(cannot render config: {e})"))
     }
+}
+
+/// Sets one key from the value of its environment variable (named for errors).
+type EnvSetter = fn(&mut Config, &str, String) -> Result<(), ConfigError>;
+
+/// The `URVC_<KEY>` variables and what each sets, in the order they apply (`URVC_MODEL`
+/// before `URVC_ORT_LIB`, which needs an encoder).
+const ENV: &[(&str, EnvSetter)] = &[
+    ("URVC_MAX_RECORDING_BYTES", |c, k, v| {
+        set(&mut c.mcap.max_recording_bytes, k, &v)
+    }),
+    ("URVC_TOPICS", |c, _, v| {
+        c.mcap.topics = comma_list(&v);
+        Ok(())
+    }),
+    ("URVC_FPS", |c, k, v| set(&mut c.mcap.fps, k, &v)),
+    ("URVC_THUMBNAIL_SIZE", |c, k, v| {
+        set(&mut c.mcap.thumbnail_size, k, &v)
+    }),
+    ("URVC_MODEL", |c, _, v| {
+        if !v.trim().is_empty() {
+            match &mut c.encoder {
+                Some(enc) => enc.model = PathBuf::from(v),
+                None => c.encoder = Some(EncoderConfig::new(v)),
+            }
+        }
+        Ok(())
+    }),
+    ("URVC_ORT_LIB", |c, k, v| {
+        if v.trim().is_empty() {
+            return Ok(());
+        }
+        match &mut c.encoder {
+            Some(enc) => {
+                enc.ort_lib = Some(PathBuf::from(v));
+                Ok(())
+            }
+            None => Err(ConfigError::Env {
+                var: k.into(),
+                value: v,
+                message: "no image encoder is configured: set URVC_MODEL or an [encoder] section with `model`".into(),
+            }),
+        }
+    }),
+    ("URVC_LISTEN", |c, _, v| {
+        c.server.listen = v;
+        Ok(())
+    }),
+    ("URVC_DATA_DIR", |c, _, v| {
+        c.server.data_dir = PathBuf::from(v);
+        Ok(())
+    }),
+    ("URVC_MAX_BODY_BYTES", |c, k, v| {
+        set(&mut c.server.max_body_bytes, k, &v)
+    }),
+    ("URVC_TOKEN", |c, _, v| {
+        c.server.token = (!v.is_empty()).then_some(v);
+        Ok(())
+    }),
+    ("URVC_KEEP_VERSIONS", |c, k, v| {
+        set(&mut c.server.keep_versions, k, &v)
+    }),
+    ("URVC_DIAGNOSTICS", |c, k, v| {
+        set(&mut c.server.diagnostics, k, &v)
+    }),
+    ("URVC_DIAGNOSTICS_MAX_EPISODES", |c, k, v| {
+        set(&mut c.server.diagnostics_max_episodes, k, &v)
+    }),
+    ("URVC_AUTH_READ", |c, k, v| {
+        set(&mut c.server.auth_read, k, &v)
+    }),
+    ("URVC_MAX_QUEUED_WRITES", |c, k, v| {
+        set(&mut c.server.max_queued_writes, k, &v)
+    }),
+    ("URVC_CORS_ORIGINS", |c, _, v| {
+        c.server.cors_origins = comma_list(&v);
+        Ok(())
+    }),
+    ("URVC_ENGINE", |c, k, v| set(&mut c.engine.kind, k, &v)),
+    ("URVC_AUTO_SWITCH_FRAMES", |c, k, v| {
+        set(&mut c.engine.auto_switch_frames, k, &v)
+    }),
+    ("URVC_CHECKPOINT_EVERY", |c, k, v| {
+        set(&mut c.engine.checkpoint_every, k, &v)
+    }),
+    ("URVC_TAU", |c, k, v| set(&mut c.engine.tau, k, &v)),
+    ("URVC_RHO", |c, k, v| set(&mut c.engine.rho, k, &v)),
+    ("URVC_TOP_M", |c, k, v| {
+        let t = v.trim();
+        c.engine.top_m = if t.is_empty() || t.eq_ignore_ascii_case("none") {
+            None
+        } else {
+            Some(parse(k, t)?)
+        };
+        Ok(())
+    }),
+    ("URVC_HORIZON", |c, k, v| set(&mut c.engine.horizon, k, &v)),
+    ("URVC_POSITIVE_FRAC", |c, k, v| {
+        set(&mut c.engine.positive_frac, k, &v)
+    }),
+    ("URVC_THREADS", |c, k, v| set(&mut c.engine.threads, k, &v)),
+    ("URVC_BOUND_DIM", |c, k, v| {
+        set(&mut c.engine.bound_dim, k, &v)
+    }),
+    ("URVC_VECTORS", |c, k, v| set(&mut c.engine.vectors, k, &v)),
+];
+
+/// `value` parsed for the variable `var`; the error names both.
+fn parse<T: std::str::FromStr>(var: &str, value: &str) -> Result<T, ConfigError>
+where
+    T::Err: std::fmt::Display,
+{
+    value.trim().parse().map_err(|e: T::Err| ConfigError::Env {
+        var: var.into(),
+        value: value.into(),
+        message: e.to_string(),
+    })
+}
+
+/// Sets `field` to `value` parsed for the variable `var`.
+fn set<T: std::str::FromStr>(field: &mut T, var: &str, value: &str) -> Result<(), ConfigError>
+where
+    T::Err: std::fmt::Display,
+{
+    *field = parse(var, value)?;
+    Ok(())
+}
+
+/// The non-empty items of a comma-separated value.
+fn comma_list(v: &str) -> Vec<String> {
+    v.split(',')
+        .map(str::trim)
+        .filter(|t| !t.is_empty())
+        .map(String::from)
+        .collect()
 }
 
 #[cfg(test)]
