@@ -6,6 +6,7 @@ use anyhow::Result;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
+use super::encoder::{bad_encoder, EncoderArgs};
 use super::io::write_lines;
 use super::BadInput;
 
@@ -13,6 +14,8 @@ use super::BadInput;
 /// ONNX image encoder, or, when it carries them, its embeddings as they are.
 #[derive(Args)]
 pub struct EmbedArgs {
+    #[command(flatten)]
+    pub encoder: EncoderArgs,
     /// The MCAP recording (foxglove.CompressedImage JSON/protobuf, ROS 2 sensor_msgs images,
     /// or a topic of float vectors).
     #[arg(long, short)]
@@ -20,19 +23,12 @@ pub struct EmbedArgs {
     /// Where to write the episode (JSON Lines, one line; `-` for stdout).
     #[arg(long, short)]
     pub output: PathBuf,
-    /// The ONNX image encoder (a SigLIP-2 vision tower; see README). Not needed when the
-    /// recording carries embeddings.
-    #[arg(long)]
-    pub model: Option<PathBuf>,
-    /// Encoder settings as TOML (the README's encoder config keys); flags override it.
-    #[arg(long)]
-    pub encoder_config: Option<PathBuf>,
     /// The camera (or embedding) topic; default the first embedding topic, else the first
     /// image topic. Repeat for several cameras (their embeddings are concatenated).
     #[arg(long = "topic")]
     pub topics: Vec<String>,
     /// Frames kept per second of log time (0 keeps every frame).
-    #[arg(long, default_value_t = 5.0)]
+    #[arg(long, default_value_t = urvc::ingest::McapOptions::default().fps)]
     pub fps: f64,
     /// Episode id; default the recording's `urvc.episode_id` metadata.
     #[arg(long)]
@@ -40,71 +36,20 @@ pub struct EmbedArgs {
     /// Task; default the recording's `urvc.task` metadata, else "default".
     #[arg(long)]
     pub task: Option<String>,
-    /// The ONNX Runtime shared library (libonnxruntime.so.1.32.0).
-    #[arg(long, env = "ORT_DYLIB_PATH")]
-    pub ort_lib: Option<PathBuf>,
-    /// Images per encoder call.
-    #[arg(long)]
-    pub batch_size: Option<usize>,
-    /// ONNX Runtime intra-op threads (0: one per core).
-    #[arg(long)]
-    pub threads: Option<usize>,
 }
 
 pub fn run(a: EmbedArgs) -> Result<()> {
     let EmbedArgs {
+        encoder,
         input,
         output,
-        model,
-        encoder_config,
         topics,
         fps,
         episode_id,
         task,
-        ort_lib,
-        batch_size,
-        threads,
     } = a;
-    use urvc::ingest::{EncoderConfig, EncoderError, IngestError};
-    let bad_encoder = |e: EncoderError| -> anyhow::Error {
-        match e {
-            EncoderError::Run { .. } => e.into(),
-            other => BadInput(other.to_string()).into(),
-        }
-    };
-    let mut cfg = match &encoder_config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| {
-                BadInput(format!("cannot read --encoder-config {}: {e}", p.display()))
-            })?;
-            Some(
-                toml::from_str::<EncoderConfig>(&text)
-                    .map_err(|e| BadInput(format!("--encoder-config {}: {e}", p.display())))?,
-            )
-        }
-        None => None,
-    };
-    if let Some(m) = model {
-        match &mut cfg {
-            Some(c) => c.model = m,
-            None => cfg = Some(EncoderConfig::new(m)),
-        }
-    }
-    let encoder = match cfg {
-        Some(mut c) => {
-            if ort_lib.is_some() {
-                c.ort_lib = ort_lib;
-            }
-            if let Some(b) = batch_size {
-                c.batch_size = b;
-            }
-            if let Some(t) = threads {
-                c.intra_threads = t;
-            }
-            Some(urvc::ingest::Encoder::load(&c).map_err(bad_encoder)?)
-        }
-        None => None,
-    };
+    use urvc::ingest::IngestError;
+    let encoder = encoder.load(None)?;
     let opts = urvc::ingest::McapOptions {
         topics,
         fps,

@@ -20,9 +20,9 @@ use serde_json::Value;
 use urvc::ingest::lerobot::{
     embed_episodes, plan_episodes, Dataset, EpisodePlan, ImportOptions, LerobotError, Sampling,
 };
-use urvc::ingest::{Encoder, EncoderConfig, EncoderError};
 use urvc::model::EpisodeRecord;
 
+use super::encoder::EncoderArgs;
 use super::BadInput;
 
 #[derive(Subcommand)]
@@ -37,6 +37,8 @@ pub enum ImportCommand {
 /// `urvc import lerobot DATASET_DIR`.
 #[derive(Args)]
 pub struct ImportLerobotArgs {
+    #[command(flatten)]
+    pub encoder: EncoderArgs,
     /// The LeRobot dataset's root (the directory holding meta/info.json), v3.0 or v2.1.
     pub dataset: PathBuf,
     /// Store into this data directory (the service's; stop the service first, or use
@@ -64,23 +66,8 @@ pub struct ImportLerobotArgs {
     /// Embed every N-th frame instead.
     #[arg(long)]
     pub stride: Option<usize>,
-    /// The ONNX image encoder (a SigLIP-2 vision tower; see README).
-    #[arg(long, conflicts_with = "embedding_column")]
-    pub model: Option<PathBuf>,
-    /// Encoder settings as TOML (the README's encoder config keys); flags override it.
-    #[arg(long, conflicts_with = "embedding_column")]
-    pub encoder_config: Option<PathBuf>,
-    /// The ONNX Runtime shared library (libonnxruntime.so.1.32.0).
-    #[arg(long, env = "ORT_DYLIB_PATH")]
-    pub ort_lib: Option<PathBuf>,
-    /// Images per encoder call.
-    #[arg(long)]
-    pub batch_size: Option<usize>,
-    /// ONNX Runtime intra-op threads (0: one per core).
-    #[arg(long)]
-    pub threads: Option<usize>,
     /// Use this data-file column of precomputed embeddings instead of decoding videos.
-    #[arg(long)]
+    #[arg(long, conflicts_with_all = ["model", "encoder_config"])]
     pub embedding_column: Option<String>,
     /// The urvc task of every episode [default: each episode's own LeRobot task].
     #[arg(long)]
@@ -94,7 +81,7 @@ pub struct ImportLerobotArgs {
     pub episodes: Vec<u64>,
     /// A video frame serves a timestamp only if it is less than this many seconds from it
     /// (LeRobot's tolerance_s).
-    #[arg(long, default_value_t = 1e-4)]
+    #[arg(long, default_value_t = urvc::ingest::lerobot::import::DEFAULT_TOLERANCE_S)]
     pub tolerance_s: f64,
 }
 
@@ -317,47 +304,6 @@ fn as_b64(mut r: EpisodeRecord) -> EpisodeRecord {
     r
 }
 
-fn load_encoder(
-    a: &ImportLerobotArgs,
-    from_config: Option<EncoderConfig>,
-) -> Result<Option<Encoder>> {
-    let mut cfg = match &a.encoder_config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| {
-                BadInput(format!("cannot read --encoder-config {}: {e}", p.display()))
-            })?;
-            Some(
-                toml::from_str::<EncoderConfig>(&text)
-                    .map_err(|e| BadInput(format!("--encoder-config {}: {e}", p.display())))?,
-            )
-        }
-        None => None,
-    };
-    if let Some(m) = &a.model {
-        match &mut cfg {
-            Some(c) => c.model = m.clone(),
-            None => cfg = Some(EncoderConfig::new(m)),
-        }
-    }
-    let cfg = cfg.or(from_config);
-    let Some(mut c) = cfg else {
-        return Ok(None);
-    };
-    if a.ort_lib.is_some() {
-        c.ort_lib = a.ort_lib.clone();
-    }
-    if let Some(b) = a.batch_size {
-        c.batch_size = b;
-    }
-    if let Some(t) = a.threads {
-        c.intra_threads = t;
-    }
-    Encoder::load(&c).map(Some).map_err(|e| match e {
-        EncoderError::Run { .. } => anyhow::Error::new(e),
-        other => BadInput(other.to_string()).into(),
-    })
-}
-
 fn bad_lerobot(e: LerobotError) -> anyhow::Error {
     BadInput(e.to_string()).into()
 }
@@ -392,7 +338,7 @@ pub fn run(a: ImportLerobotArgs) -> Result<()> {
         (_, Some(n)) => Sampling::Stride(n),
         (Some(0.0), None) => Sampling::All,
         (Some(f), None) => Sampling::Fps(f),
-        (None, None) => Sampling::Fps(5.0),
+        (None, None) => opts.sampling,
     };
     opts.embedding_column = a.embedding_column.clone();
     opts.tolerance_s = a.tolerance_s;
@@ -406,7 +352,8 @@ pub fn run(a: ImportLerobotArgs) -> Result<()> {
     let encoder = if a.embedding_column.is_some() {
         None
     } else {
-        load_encoder(&a, config.as_ref().and_then(|c| c.encoder.clone()))?
+        a.encoder
+            .load(config.as_ref().and_then(|c| c.encoder.clone()))?
     };
     if opts.embedding_column.is_none() && encoder.is_none() {
         return Err(BadInput(

@@ -5,6 +5,7 @@
 pub mod audit;
 pub mod correct;
 pub mod embed;
+mod encoder;
 pub mod export;
 pub mod import;
 mod io;

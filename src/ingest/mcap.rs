@@ -8,6 +8,9 @@
 //! Frames are ordered by log time. `frame_index` is a message's index among its topic's
 //! messages and `num_frames` the topic's message count, so the time labels `(idx + 1) / T`
 //! describe the whole recording even when only a few frames per second are embedded.
+//!
+//! One file, though long: the two passes over the recording (headers, then the kept messages)
+//! and the topic layouts they decode share their record walk.
 
 use std::collections::HashMap;
 use std::fs::File;
@@ -47,7 +50,7 @@ impl Default for McapOptions {
     fn default() -> Self {
         McapOptions {
             topics: Vec::new(),
-            fps: 5.0,
+            fps: super::DEFAULT_FPS,
             episode_id: None,
             task: None,
         }

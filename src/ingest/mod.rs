@@ -33,6 +33,11 @@ pub use self::mcap::{
 
 use crate::model::InputError;
 
+/// Frames kept per second of a recording or episode by default (MCAP recordings, LeRobot
+/// imports, the service's `[mcap] fps`): enough to follow a manipulation's progress, a fifth
+/// to a sixth of a camera's frames to embed.
+pub const DEFAULT_FPS: f64 = 5.0;
+
 /// Why a recording could not become an episode. Each names the file, topic or message.
 #[derive(Debug, thiserror::Error)]
 pub enum IngestError {

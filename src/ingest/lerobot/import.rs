@@ -10,6 +10,9 @@
 //! An episode that fails (a video shorter than the episode, an undecodable stream, rows that
 //! disagree with the metadata) is reported with its reason and the others go on; nothing of
 //! it is handed on, so nothing of it is stored.
+//!
+//! One file, though long: the decode thread and the encoder thread speak one protocol
+//! (`Work`), written and read together.
 
 use std::sync::mpsc;
 
@@ -21,6 +24,10 @@ use super::LerobotError;
 use crate::ingest::video::each_frame_at;
 use crate::ingest::Encoder;
 use crate::model::{EpisodeRecord, MAX_ID_LEN};
+
+/// LeRobot's own default `tolerance_s`: a video frame serves a timestamp only if it is
+/// closer than this.
+pub const DEFAULT_TOLERANCE_S: f64 = 1e-4;
 
 /// Which frames of an episode are embedded.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -99,9 +106,9 @@ impl ImportOptions {
     pub fn new(dataset: &Dataset) -> Self {
         ImportOptions {
             cameras: Vec::new(),
-            sampling: Sampling::Fps(5.0),
+            sampling: Sampling::Fps(crate::ingest::DEFAULT_FPS),
             embedding_column: None,
-            tolerance_s: 1e-4,
+            tolerance_s: DEFAULT_TOLERANCE_S,
             task: None,
             id_prefix: default_id_prefix(dataset),
             episodes: None,
@@ -111,16 +118,20 @@ impl ImportOptions {
     }
 }
 
-/// `<dataset directory name>-ep`, with the characters an episode id may not hold replaced.
-pub fn default_id_prefix(dataset: &Dataset) -> String {
-    let name = dataset
+/// The dataset directory's own name (what the import records, and the ids start with).
+fn dataset_name(dataset: &Dataset) -> String {
+    dataset
         .root
         .canonicalize()
         .unwrap_or_else(|_| dataset.root.clone())
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let clean: String = name
+        .unwrap_or_default()
+}
+
+/// `<dataset directory name>-ep`, with the characters an episode id may not hold replaced.
+pub fn default_id_prefix(dataset: &Dataset) -> String {
+    let clean: String = dataset_name(dataset)
         .chars()
         .map(|c| {
             if c.is_ascii_alphanumeric() || "._:-".contains(c) {
@@ -230,13 +241,7 @@ pub fn plan_episodes(
             out
         }
     };
-    let dataset_name = dataset
-        .root
-        .canonicalize()
-        .unwrap_or_else(|_| dataset.root.clone())
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
+    let dataset_name = dataset_name(dataset);
     let mut plans = Vec::with_capacity(selected.len());
     for ep in selected {
         let id = format!("{}{:06}", opts.id_prefix, ep.episode_index);
