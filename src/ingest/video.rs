@@ -80,6 +80,61 @@ pub struct DecodeStats {
     pub converted: usize,
 }
 
+/// A video file opened for decoding: its demuxer, its best video stream and a decoder for
+/// it with `threads` frame threads (0: FFmpeg's choice).
+struct Opened {
+    input: ffmpeg::format::context::Input,
+    stream_index: usize,
+    time_base: ffmpeg::Rational,
+    codec: String,
+    decoder: ffmpeg::decoder::Video,
+}
+
+impl Opened {
+    fn open(path: &Path, threads: usize) -> Result<Opened, VideoError> {
+        init();
+        let input = ffmpeg::format::input(path).map_err(|e| VideoError::Open {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        let (stream_index, time_base, parameters) = {
+            let stream = input
+                .streams()
+                .best(ffmpeg::media::Type::Video)
+                .ok_or_else(|| VideoError::NoVideoStream {
+                    path: path.to_path_buf(),
+                })?;
+            (stream.index(), stream.time_base(), stream.parameters())
+        };
+        let codec = ffmpeg::codec::decoder::find(parameters.id())
+            .map(|c| c.name().to_string())
+            .unwrap_or_else(|| format!("{:?}", parameters.id()));
+        let undecodable = |reason: String| VideoError::Undecodable {
+            path: path.to_path_buf(),
+            codec: codec.clone(),
+            reason,
+        };
+        let mut context = ffmpeg::codec::context::Context::from_parameters(parameters)
+            .map_err(|e| undecodable(e.to_string()))?;
+        context.set_threading(ffmpeg::threading::Config {
+            kind: ffmpeg::threading::Type::Frame,
+            count: threads,
+            ..Default::default()
+        });
+        let decoder = context
+            .decoder()
+            .video()
+            .map_err(|e| undecodable(e.to_string()))?;
+        Ok(Opened {
+            input,
+            stream_index,
+            time_base,
+            codec,
+            decoder,
+        })
+    }
+}
+
 /// The frames nearest the presentation times `wanted` (seconds, ascending) of the video at
 /// `path`, as RGB, one per wanted time; `threads` decoder threads (0: FFmpeg's choice).
 pub fn frames_at(
@@ -105,44 +160,22 @@ pub fn each_frame_at(
     threads: usize,
     on_frame: &mut dyn FnMut(RgbImage) -> bool,
 ) -> Result<DecodeStats, VideoError> {
-    init();
     let mut stats = DecodeStats::default();
     if wanted.is_empty() {
         return Ok(stats);
     }
-    let open_err = |reason: String| VideoError::Open {
-        path: path.to_path_buf(),
-        reason,
-    };
-    let mut input = ffmpeg::format::input(path).map_err(|e| open_err(e.to_string()))?;
-    let (stream_index, time_base, parameters) = {
-        let stream = input
-            .streams()
-            .best(ffmpeg::media::Type::Video)
-            .ok_or_else(|| VideoError::NoVideoStream {
-                path: path.to_path_buf(),
-            })?;
-        (stream.index(), stream.time_base(), stream.parameters())
-    };
-    let codec_name = ffmpeg::codec::decoder::find(parameters.id())
-        .map(|c| c.name().to_string())
-        .unwrap_or_else(|| format!("{:?}", parameters.id()));
+    let Opened {
+        mut input,
+        stream_index,
+        time_base,
+        codec: codec_name,
+        mut decoder,
+    } = Opened::open(path, threads)?;
     let undecodable = |reason: String| VideoError::Undecodable {
         path: path.to_path_buf(),
         codec: codec_name.clone(),
         reason,
     };
-    let mut context = ffmpeg::codec::context::Context::from_parameters(parameters)
-        .map_err(|e| undecodable(e.to_string()))?;
-    context.set_threading(ffmpeg::threading::Config {
-        kind: ffmpeg::threading::Type::Frame,
-        count: threads,
-        ..Default::default()
-    });
-    let mut decoder = context
-        .decoder()
-        .video()
-        .map_err(|e| undecodable(e.to_string()))?;
     let seconds = |pts: i64| {
         pts as f64 * f64::from(time_base.numerator()) / f64::from(time_base.denominator())
     };
@@ -346,36 +379,18 @@ fn to_rgb(frame: &Frame, scaler: &mut Option<scaling::Context>) -> Result<RgbIma
 /// Decodes every frame of the video at `path` without converting any: how many there are
 /// (for `urvc-bench import`, which times it).
 pub fn decode_all(path: &Path, threads: usize) -> Result<usize, VideoError> {
-    init();
-    let mut input = ffmpeg::format::input(path).map_err(|e| VideoError::Open {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    })?;
-    let (stream_index, parameters) = {
-        let s = input
-            .streams()
-            .best(ffmpeg::media::Type::Video)
-            .ok_or_else(|| VideoError::NoVideoStream {
-                path: path.to_path_buf(),
-            })?;
-        (s.index(), s.parameters())
-    };
+    let Opened {
+        mut input,
+        stream_index,
+        codec,
+        mut decoder,
+        ..
+    } = Opened::open(path, threads)?;
     let undecodable = |reason: String| VideoError::Undecodable {
         path: path.to_path_buf(),
-        codec: format!("{:?}", parameters.id()),
+        codec: codec.clone(),
         reason,
     };
-    let mut context = ffmpeg::codec::context::Context::from_parameters(parameters.clone())
-        .map_err(|e| undecodable(e.to_string()))?;
-    context.set_threading(ffmpeg::threading::Config {
-        kind: ffmpeg::threading::Type::Frame,
-        count: threads,
-        ..Default::default()
-    });
-    let mut decoder = context
-        .decoder()
-        .video()
-        .map_err(|e| undecodable(e.to_string()))?;
     let mut frame = Frame::empty();
     let mut n = 0;
     let mut packet = ffmpeg::Packet::empty();
