@@ -13,6 +13,9 @@
 //! `URVC_FPS`, `URVC_THUMBNAIL_SIZE`, and of the `[encoder]` section `URVC_MODEL` (which creates
 //! the section with SigLIP-2 defaults when the file has none) and `URVC_ORT_LIB`; the encoder's
 //! other keys and the hnsw engine's `[engine.index]` keys are set in the file.
+//!
+//! One file, though long: each key's default, file, environment variable and flag are one
+//! precedence rule, and its tests (a third of the file) hold them together.
 
 use std::path::{Path, PathBuf};
 

@@ -27,6 +27,9 @@
 //! Graphs grown after a restart therefore get other levels than they would have without
 //! one, and later nominations can differ within the engine's agreement bound. Labels served
 //! right after the restart are those from before it.
+//!
+//! One file, though long: a checkpoint's writing, reading and checking against the store are
+//! one file format and must be read together.
 
 use std::collections::HashMap;
 use std::io::{BufReader, BufWriter, Write};

@@ -14,6 +14,10 @@
 //! independent of it, the f32 values only *nominate* candidates: every candidate within
 //! [`nomination_margin`] of the row's f32 maximum is re-scored with a fixed-order f64 dot
 //! product, and the representative and the `ρ` test use that f64 score with SPEC's tie rules.
+//!
+//! One file, though long: the pair engine's blocking, its f32 nomination with the error bound
+//! that decides what is rescored in f64, and the band arithmetic are one argument, proved and
+//! tested together; apart, each part would have to be read with the others open.
 
 use super::bound::{need_mask, BoundView, MaskScratch, SLACK};
 use super::kernel::{band_products, Band, Kernel, Products};

@@ -15,6 +15,10 @@
 //! whose best two lie within the nomination margin can be re-examined candidate by candidate.
 //! Each similarity is computed by the same instruction sequence wherever its tile falls (edge
 //! tiles included), so the values do not depend on how the band was cut.
+//!
+//! One file, though long: the kernels for each instruction set (portable, AVX2 + FMA,
+//! AVX-512) and their run-time dispatch are one algorithm written against one tile contract,
+//! and the tests hold them equal bit for bit; they change together.
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};

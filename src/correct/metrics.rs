@@ -1,5 +1,9 @@
 //! The metrics of SPEC §3: coverage, roughness, negative advantage, correlations, and the
 //! ground-truth measures when episodes carry `progress_true`.
+//!
+//! One file, though long: every §3 metric is computed from the same per-episode sums, which
+//! the service keeps and recombines as episodes change; the sums and the metrics change
+//! together.
 
 use std::collections::BTreeMap;
 

@@ -23,6 +23,9 @@
 //! hard-linked (symlinked across file systems), never re-encoded. The copy is built beside
 //! the output and renamed into place, so a failed export leaves nothing, and the original is
 //! only read.
+//!
+//! One file, though long: the files a relabelled copy changes (tasks, frames, episodes,
+//! statistics, info) must change together to stay one loadable dataset.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;

@@ -29,6 +29,10 @@
 //! inserted into it are also queued for the new one; the writer swaps the new graph in at
 //! its next write once it is ready ([`TaskIndex::poll_rebuilds`]), and a checkpoint waits
 //! for every rebuild in flight ([`TaskIndex::finish_rebuilds`]).
+//!
+//! One file, though long: the graph settings, the band graphs and the nomination share the
+//! band layout and the task's vector table; the parts that stand alone have their own files
+//! (persist, rows, engine, agreement).
 
 pub mod agreement;
 pub mod engine;

@@ -8,6 +8,10 @@
 //! Pillow applies between its two passes on `uint8` images, so that `tests/data/reference_embed.py`
 //! (Pillow on mode-"F" planes) reproduces it to float precision; the difference from
 //! Hugging Face's `uint8` path is below one grey level.
+//!
+//! One file, though long: loading ONNX Runtime, the model's contract (its input, size and
+//! output) and the preprocessing that must equal SigLIP-2's processor are the encoder's one
+//! promise, tested against Python onnxruntime as one.
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;

@@ -9,6 +9,10 @@
 //! (matches, labels) is not stored: it is recomputed from the episodes at start.
 //!
 //! Calls here block (fsync, SQLite): the service calls them from its writer thread only.
+//!
+//! One file, though long: an ingest is one durable step across the segments and the
+//! database, and its ordering (fsync before commit, orphans trimmed at open) is read here
+//! whole; the segment files, the thumbnails and the read-only view have their own.
 
 pub mod at_rest;
 pub mod segment;
