@@ -104,23 +104,44 @@ pub fn bench_embed(cfg: &EmbedBenchConfig) -> Result<EmbedBenchReport, String> {
     result
 }
 
-fn run(cfg: &EmbedBenchConfig, dir: &Path) -> Result<EmbedBenchReport, String> {
-    let model = match &cfg.model {
-        Some(m) => m.clone(),
+/// The encoder a benchmark runs: `model` if given, else the small SigLIP-shaped model that
+/// `make_bench_encoder.py` (in `scripts`) writes into `dir`; with the model's path.
+pub(crate) fn load_encoder(
+    model: Option<&Path>,
+    scripts: &Path,
+    dir: &Path,
+    ort_lib: Option<PathBuf>,
+    batch_size: usize,
+    threads: usize,
+) -> Result<(Encoder, PathBuf), String> {
+    let model = match model {
+        Some(m) => m.to_path_buf(),
         None => {
             let m = dir.join("bench_encoder.onnx");
             run_python(
-                &cfg.scripts.join("make_bench_encoder.py"),
+                &scripts.join("make_bench_encoder.py"),
                 &[m.display().to_string()],
             )?;
             m
         }
     };
     let mut ecfg = EncoderConfig::new(&model);
-    ecfg.ort_lib = cfg.ort_lib.clone();
-    ecfg.batch_size = cfg.batch_size;
-    ecfg.intra_threads = cfg.threads;
+    ecfg.ort_lib = ort_lib;
+    ecfg.batch_size = batch_size;
+    ecfg.intra_threads = threads;
     let enc = Encoder::load(&ecfg).map_err(|e| e.to_string())?;
+    Ok((enc, model))
+}
+
+fn run(cfg: &EmbedBenchConfig, dir: &Path) -> Result<EmbedBenchReport, String> {
+    let (enc, model) = load_encoder(
+        cfg.model.as_deref(),
+        &cfg.scripts,
+        dir,
+        cfg.ort_lib.clone(),
+        cfg.batch_size,
+        cfg.threads,
+    )?;
 
     let mut paths = Vec::with_capacity(cfg.images);
     let mut jpegs = Vec::with_capacity(cfg.images);

@@ -7,8 +7,7 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use crate::embed::run_python;
-use urvc::ingest::{Encoder, EncoderConfig};
+use crate::embed::{load_encoder, run_python};
 
 /// Parameters of `urvc-bench import`.
 #[derive(Debug, Clone)]
@@ -122,22 +121,14 @@ pub fn bench_import(cfg: &ImportBenchConfig) -> Result<ImportBenchReport, String
                 d
             }
         };
-        let model = match &cfg.model {
-            Some(m) => m.clone(),
-            None => {
-                let m = dir.join("bench_encoder.onnx");
-                run_python(
-                    &cfg.embed_scripts.join("make_bench_encoder.py"),
-                    &[m.display().to_string()],
-                )?;
-                m
-            }
-        };
-        let mut ecfg = EncoderConfig::new(&model);
-        ecfg.ort_lib = cfg.ort_lib.clone();
-        ecfg.batch_size = cfg.batch_size;
-        ecfg.intra_threads = cfg.threads;
-        let enc = Encoder::load(&ecfg).map_err(|e| e.to_string())?;
+        let (enc, model) = load_encoder(
+            cfg.model.as_deref(),
+            &cfg.embed_scripts,
+            &dir,
+            cfg.ort_lib.clone(),
+            cfg.batch_size,
+            cfg.threads,
+        )?;
         let dataset = Dataset::open(&root).map_err(|e| e.to_string())?;
         let mut opts = ImportOptions::new(&dataset);
         opts.sampling = if cfg.fps == 0.0 {
