@@ -25,6 +25,9 @@
 //! (`MatchParams::exact_scores`), never keep an f32 score. Rows that were made uncapped and
 //! capped later (at the switch from the exact engine, or read from a format-3 checkpoint)
 //! keep their f32 keys: turning those into codes would need every similarity recomputed.
+//!
+//! The row storage is in [`rows`]; this file is long only for its tests, which check the
+//! lists against a plain sorted `Vec` per frame.
 
 use serde::{Deserialize, Serialize};
 use std::cmp::Ordering;
@@ -306,8 +309,8 @@ impl KeptLists {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rows::{code, code_floor};
     use proptest::prelude::*;
+    use rows::{code, code_floor};
     use std::collections::HashMap;
 
     /// What the lists were before: a `Vec` of exact `(sim, id)` per frame, sorted, inserted
