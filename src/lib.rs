@@ -28,10 +28,10 @@
 //!   open; the read-only view exports use (`store::at_rest`). No SQL lives outside it.
 //! - [`corpus`]: the single writer that applies ingests and deletions incrementally (equal to
 //!   the batch engine) and publishes immutable versions that readers never wait for, a file
-//!   per stage.
+//!   per stage; and which recorded episodes' thumbnails are kept (`corpus::ThumbnailKeeper`).
 //! - [`config`]: the service's configuration: defaults, `config/urvc.toml`, `URVC_…` env, flags.
 //! - [`api`]: the axum HTTP service of SPEC §5 (`urvc serve`), thin over [`corpus`]: routes,
-//!   recordings uploaded over HTTP and their thumbnails (`api::mcap`), the background
+//!   recordings uploaded over HTTP and their thumbnails' routes (`api::mcap`), the background
 //!   diagnostics of `/v1/stats` (`api::diagnostics`), the dashboard and its read routes
 //!   (`api::ui`).
 //! - [`export`]: label exports for training pipelines at a stated corpus version, reproducible

@@ -11,12 +11,12 @@
 //! Thumbnails are written durably *before* the episode is acknowledged, under a name that
 //! carries the episode's content hash ([`crate::store::thumbnails`]); they are served only
 //! while the published corpus holds that id with that hash, so a deleted episode's thumbnails
-//! are never served, and a sweeper removes their file once the corpus no longer holds them.
+//! are never served, and a sweeper removes their file once the corpus no longer holds them
+//! ([`crate::corpus::ThumbnailKeeper`] keeps that account).
 
-use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, Weak};
+use std::sync::{Arc, Weak};
 use std::time::Duration;
 
 use axum::body::Body;
@@ -32,11 +32,10 @@ use tokio::io::AsyncWriteExt;
 use super::error::ApiError;
 use super::AppState;
 use crate::config::Config;
-use crate::corpus::Snapshot;
+use crate::corpus::ThumbnailKeeper;
 use crate::ingest::thumbnail::thumbnail_jpeg;
 use crate::ingest::{episode_from_mcap_with, Encoder, IngestError, McapHooks, McapOptions};
 use crate::model::{is_valid_id, validate, Episode};
-use crate::store::thumbnails::Thumbnails;
 use crate::store::{content_hash, StoreError};
 
 use super::Shared;
@@ -77,21 +76,8 @@ pub struct Recordings {
     /// Longest side of thumbnails; 0 keeps none.
     pub thumbnail_size: u32,
     tmp_dir: PathBuf,
-    thumbnails: Thumbnails,
-    registry: Mutex<Registry>,
-}
-
-/// Which thumbnail files the sweeper may remove.
-///
-/// `acked`: files of acknowledged ingests. `pending`: files of ingests in flight (counted, as
-/// two requests may carry the same content). A file is removed only when it is acknowledged,
-/// not pending, and absent from a snapshot read *while holding this lock* — an ingest moves
-/// its file from pending to acked (under the lock) only after its version is published, so
-/// such a snapshot already holds it.
-#[derive(Default)]
-struct Registry {
-    acked: HashSet<(String, u64)>,
-    pending: HashMap<(String, u64), usize>,
+    /// The thumbnail files and which of them may be removed.
+    pub thumbnails: ThumbnailKeeper,
 }
 
 static UPLOADS: AtomicU64 = AtomicU64::new(0);
@@ -132,84 +118,9 @@ impl Recordings {
             fps: config.mcap.fps,
             thumbnail_size: config.mcap.thumbnail_size,
             tmp_dir,
-            thumbnails: Thumbnails::open(data_dir)?,
-            registry: Mutex::new(Registry::default()),
+            thumbnails: ThumbnailKeeper::open(data_dir)?,
         })
     }
-
-    fn registry(&self) -> std::sync::MutexGuard<'_, Registry> {
-        self.registry
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
-    }
-
-    /// At start: keeps the thumbnail files of episodes the corpus holds, removes the others
-    /// (written by an ingest that was never acknowledged, or of episodes deleted before a
-    /// crash).
-    pub fn adopt(&self, snap: &Snapshot) -> Result<(), StoreError> {
-        let mut reg = self.registry();
-        for (id, hash) in self.thumbnails.list()? {
-            if holds(snap, &id, hash) {
-                reg.acked.insert((id, hash));
-            } else {
-                self.thumbnails.remove(&id, hash)?;
-            }
-        }
-        Ok(())
-    }
-
-    /// Removes the thumbnails of acknowledged episodes the latest corpus no longer holds.
-    fn sweep(&self, latest: impl FnOnce() -> Arc<Snapshot>) {
-        let mut reg = self.registry();
-        let snap = latest();
-        let gone: Vec<(String, u64)> = reg
-            .acked
-            .iter()
-            .filter(|k| !reg.pending.contains_key(*k) && !holds(&snap, &k.0, k.1))
-            .cloned()
-            .collect();
-        for key in gone {
-            match self.thumbnails.remove(&key.0, key.1) {
-                Ok(()) => {
-                    reg.acked.remove(&key);
-                }
-                Err(e) => tracing::warn!("cannot remove thumbnails of {:?}: {e}", key.0),
-            }
-        }
-    }
-
-    fn begin(&self, key: &(String, u64)) {
-        *self.registry().pending.entry(key.clone()).or_default() += 1;
-    }
-
-    /// After the ingest of `key` ended (its version published, or refused).
-    fn finish(&self, key: (String, u64), acknowledged: bool) {
-        let mut reg = self.registry();
-        let left = match reg.pending.get_mut(&key) {
-            Some(n) => {
-                *n -= 1;
-                *n
-            }
-            None => 0,
-        };
-        if left == 0 {
-            reg.pending.remove(&key);
-        }
-        if acknowledged {
-            reg.acked.insert(key);
-        } else if left == 0 && !reg.acked.contains(&key) {
-            if let Err(e) = self.thumbnails.remove(&key.0, key.1) {
-                tracing::warn!("cannot remove thumbnails of refused {:?}: {e}", key.0);
-            }
-        }
-    }
-}
-
-/// Whether `snap` holds episode `id` with content hash `hash`.
-fn holds(snap: &Snapshot, id: &str, hash: u64) -> bool {
-    snap.episodes
-        .get(id)
-        .is_some_and(|e| u64::from_str_radix(&e.content_hash, 16).ok() == Some(hash))
 }
 
 /// Sweeps deleted episodes' thumbnails whenever the corpus version moves. Holds the state
@@ -227,7 +138,7 @@ pub fn spawn_sweeper(state: &Arc<AppState>) {
             }
             last = Some(version);
             let _ = tokio::task::spawn_blocking(move || {
-                s.recordings.sweep(|| s.corpus.latest());
+                s.recordings.thumbnails.sweep(|| s.corpus.latest());
             })
             .await;
         }
@@ -421,13 +332,10 @@ fn read_recording(rec: &Recordings, path: &Path, opts: &McapOptions) -> Result<R
         .flatten();
     let thumbnails = jpegs.is_some();
     if let Some(jpegs) = jpegs {
-        let key = (episode.id.clone(), hash);
-        rec.begin(&key);
-        if let Err(e) = rec.thumbnails.write(&episode.id, hash, &jpegs) {
-            rec.finish(key, false);
-            // 507 storage_full on a full disk, else 500 storage_failed.
-            return Err(ApiError::from(e));
-        }
+        // 507 storage_full on a full disk, else 500 storage_failed.
+        rec.thumbnails
+            .write(&episode.id, hash, &jpegs)
+            .map_err(ApiError::from)?;
     }
     Ok(Read {
         episode,
@@ -490,7 +398,7 @@ async fn post_mcap(
         let key = (read.episode.id.clone(), read.hash);
         let outcome = s.corpus.ingest(vec![(read.episode, None)]).await;
         if read.thumbnails {
-            s.recordings.finish(key, outcome.is_ok());
+            s.recordings.thumbnails.finish(key, outcome.is_ok());
         }
         let outcome = outcome?;
         let created = outcome.episodes.iter().any(|e| e.status == "created");

@@ -179,7 +179,7 @@ pub async fn serve(
         let snap = corpus.latest();
         tokio::task::spawn_blocking(move || {
             let r = mcap::Recordings::open(&config, encoder)?;
-            r.adopt(&snap)?;
+            r.thumbnails.adopt(&snap)?;
             Ok::<_, StoreError>(r)
         })
         .await

@@ -81,6 +81,7 @@ mod saved;
 mod snapshot;
 mod task;
 mod telemetry;
+mod thumbnails;
 mod writer;
 
 pub use handle::{CorpusHandle, DeleteOutcome, IngestOutcome, IngestedEpisode};
@@ -89,6 +90,7 @@ use snapshot::*;
 pub use snapshot::{EpisodeInfo, LabelsEntry, PastVersion, ServiceStats, Snapshot, TaskSnapshot};
 use task::*;
 pub use telemetry::{Histogram, Telemetry};
+pub use thumbnails::ThumbnailKeeper;
 
 /// A stored episode inside the writer, with its derived labels.
 ///
