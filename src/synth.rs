@@ -263,7 +263,7 @@ pub fn generate_iter(cfg: &SynthConfig) -> impl Iterator<Item = EpisodeRecord> {
             frame_index: (step > 1).then_some(frame_index),
             num_frames: (step > 1).then_some(recorded as u64),
             progress_true: cfg.with_truth.then_some(truth),
-            meta: Some(serde_json::json!({ "synth_speed": speed, "episode_index": e })),
+            meta: Some(serde_json::json!({ "synth_speed": speed })),
             ..EpisodeRecord::default()
         }
     })

@@ -199,10 +199,11 @@ fn lerobot_sidecar_reads_back_in_pyarrow_with_the_served_labels() {
     let order = server.list();
     for (pos, id) in order.iter().enumerate() {
         let rec = all.iter().find(|r| &r.episode_id == id).expect("record");
-        let want = match &rec.meta {
-            Some(m) => m["episode_index"].as_u64().expect("meta index"),
-            None => pos as u64,
-        };
+        let want = rec
+            .meta
+            .as_ref()
+            .and_then(|m| m["episode_index"].as_u64())
+            .unwrap_or(pos as u64);
         assert_eq!(ids.get(&want), Some(id), "episode_index {want}");
     }
 
@@ -333,7 +334,15 @@ fn lerobot_sidecar_reads_back_in_pyarrow_with_the_served_labels() {
 fn openpi_export_writes_chi0_prompts_and_task_index() {
     let tmp = tempdir();
     let server = Server::start(tmp.path(), &[], &[]);
-    let all = small_corpus(5);
+    // Each task numbers its episodes from 0 in `meta.episode_index`, as two LeRobot
+    // datasets imported under two tasks do.
+    let mut all = small_corpus(5);
+    let mut next: HashMap<String, u64> = HashMap::new();
+    for r in &mut all {
+        let i = next.entry(r.task.clone().unwrap_or_default()).or_default();
+        r.meta = Some(serde_json::json!({ "episode_index": *i }));
+        *i += 1;
+    }
     let refs: Vec<&EpisodeRecord> = all.iter().collect();
     let (s, v) = server.post_ndjson(&refs);
     assert_eq!(s, 201, "{v}");
@@ -403,9 +412,9 @@ fn openpi_export_writes_chi0_prompts_and_task_index() {
     assert_eq!(manifest["corpus_version"], server.version());
     assert_eq!(manifest["episode_ids"]["0"], folds[0].as_str());
 
-    // Two tasks: 0/1 for the first by name, 2/3 for the second. The synthetic episodes of
-    // both tasks number themselves from 0 in `meta.episode_index`, so one dataset of both
-    // needs a map (without one, the clash is refused).
+    // Two tasks: 0/1 for the first by name, 2/3 for the second. Both tasks number their
+    // episodes from 0 in `meta.episode_index`, so one dataset of both needs a map (without
+    // one, the clash is refused).
     let both = tmp.path().join("openpi-all");
     let (code, err) = cli_export(
         tmp.path(),

@@ -26,8 +26,20 @@ fn bearer(headers: &HeaderMap) -> Option<&str> {
     scheme.eq_ignore_ascii_case("bearer").then(|| rest.trim())
 }
 
-/// `None` when the request carries `token`, else the 401 to answer.
+/// `None` when the request carries `token`, else the 401 to answer (400 for a request with
+/// several `Authorization` headers: the field is a singleton, and which one a proxy or a
+/// server reads differs, so none of them is trusted).
 fn check(headers: &HeaderMap, token: &str, what: &str) -> Option<Response> {
+    if headers.get_all(header::AUTHORIZATION).iter().count() > 1 {
+        return Some(
+            ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "ambiguous_authorization",
+                "the request carries several Authorization headers; send exactly one `Authorization: Bearer <token>`",
+            )
+            .into_response(),
+        );
+    }
     let message = match bearer(headers) {
         None => format!("{what} needs `Authorization: Bearer <token>` (the token the service was started with, e.g. URVC_TOKEN)"),
         Some(g) if !token_matches(g.as_bytes(), token.as_bytes()) => {

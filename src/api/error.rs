@@ -16,6 +16,9 @@ pub struct ApiError {
     pub status: StatusCode,
     pub code: &'static str,
     pub message: String,
+    /// Where a refused input was wrong, for programs: `field`, `episode_id`, `line`,
+    /// `frame`, each present only when known (the message says the same for people).
+    pub at: serde_json::Map<String, serde_json::Value>,
 }
 
 /// The error code of a response, left in its extensions for the metrics middleware.
@@ -29,6 +32,7 @@ impl ApiError {
             status,
             code,
             message: message.into(),
+            at: serde_json::Map::new(),
         }
     }
 
@@ -54,7 +58,20 @@ impl From<InputError> for ApiError {
             InputErrorKind::BadJson => StatusCode::BAD_REQUEST,
             _ => StatusCode::UNPROCESSABLE_ENTITY,
         };
-        ApiError::new(status, e.kind.as_str(), e.to_string())
+        let mut r = ApiError::new(status, e.kind.as_str(), e.to_string());
+        if let Some(f) = &e.field {
+            r.at.insert("field".into(), f.as_str().into());
+        }
+        if let Some(id) = &e.episode {
+            r.at.insert("episode_id".into(), id.as_str().into());
+        }
+        if let Some(l) = e.line {
+            r.at.insert("line".into(), l.into());
+        }
+        if let Some(k) = e.frame {
+            r.at.insert("frame".into(), k.into());
+        }
+        r
     }
 }
 
@@ -62,8 +79,10 @@ impl From<CorpusError> for ApiError {
     fn from(e: CorpusError) -> Self {
         match e {
             CorpusError::Input(i) => i.into(),
-            CorpusError::Conflict { .. } => {
-                ApiError::new(StatusCode::CONFLICT, "conflict", e.to_string())
+            CorpusError::Conflict { ref id, .. } => {
+                let mut r = ApiError::new(StatusCode::CONFLICT, "conflict", e.to_string());
+                r.at.insert("episode_id".into(), id.as_str().into());
+                r
             }
             CorpusError::NotFound(id) => ApiError::not_found(&id),
             CorpusError::ShuttingDown => ApiError::new(
@@ -111,7 +130,10 @@ pub fn is_disk_full(e: &std::io::Error) -> bool {
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        let body = serde_json::json!({"error": {"code": self.code, "message": self.message}});
+        let mut error = self.at;
+        error.insert("code".into(), self.code.into());
+        error.insert("message".into(), self.message.into());
+        let body = serde_json::json!({ "error": error });
         let mut r = (self.status, Json(body)).into_response();
         r.extensions_mut().insert(ErrorCode(self.code));
         r

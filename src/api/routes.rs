@@ -69,8 +69,65 @@ pub fn router(state: Arc<AppState>, max_body_bytes: usize) -> Router {
         ))
         .layer(middleware::from_fn(super::ui::etag_for_json))
         .layer(DefaultBodyLimit::max(max_body_bytes))
+        // Bodies may come compressed (RFC 9110 §8.4); the body limits count decoded bytes.
+        .layer(tower_http::decompression::RequestDecompressionLayer::new())
+        .layer(middleware::from_fn(refuse_unknown_encoding))
         .with_state(state);
     super::limits::with_cors(app, &cors)
+}
+
+/// The content codings a request body may use (`Content-Encoding`).
+const ENCODINGS: [&str; 5] = ["gzip", "deflate", "br", "zstd", "identity"];
+
+/// Refuses a body in a content coding urvc cannot decode with 415 and `Accept-Encoding`
+/// (RFC 9110 §15.5.16), rather than reading compressed bytes as JSON; passes the supported
+/// ones on, lower-cased, to the decompression layer. Stacked codings are refused too: one
+/// is all a client needs.
+async fn refuse_unknown_encoding(mut req: Request, next: Next) -> Response {
+    let Some(v) = req.headers().get(header::CONTENT_ENCODING) else {
+        return next.run(req).await;
+    };
+    let given = v.to_str().unwrap_or("").trim().to_ascii_lowercase();
+    let codings: Vec<&str> = given
+        .split(',')
+        .map(str::trim)
+        .filter(|c| !c.is_empty() && *c != "identity")
+        .collect();
+    let several = req
+        .headers()
+        .get_all(header::CONTENT_ENCODING)
+        .iter()
+        .count()
+        > 1;
+    match codings.as_slice() {
+        [] if !several => {
+            req.headers_mut().remove(header::CONTENT_ENCODING);
+            next.run(req).await
+        }
+        [one] if !several && ENCODINGS.contains(one) => {
+            if let Ok(h) = HeaderValue::from_str(one) {
+                req.headers_mut().insert(header::CONTENT_ENCODING, h);
+            }
+            next.run(req).await
+        }
+        _ => {
+            let mut r = ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported_encoding",
+                format!(
+                    "Content-Encoding {:?} cannot be decoded: send the body as it is, or in one of {}",
+                    v.to_str().unwrap_or("(not text)"),
+                    ENCODINGS[..4].join(", ")
+                ),
+            )
+            .into_response();
+            r.headers_mut().insert(
+                header::ACCEPT_ENCODING,
+                HeaderValue::from_static("gzip, deflate, br, zstd"),
+            );
+            r
+        }
+    }
 }
 
 /// Counts every error response by its code, for `/metrics`.
@@ -209,7 +266,8 @@ async fn list_episodes(
     let Query(q) = q.map_err(|e| ApiError::bad_query(e.body_text()))?;
     let snap = s.corpus.latest();
     let offset = q.offset.unwrap_or(0);
-    let limit = q.limit.unwrap_or(100).clamp(1, MAX_PAGE);
+    // `limit=0` asks for the count only: no episodes, `total` and `next_offset` as usual.
+    let limit = q.limit.unwrap_or(100).min(MAX_PAGE);
     let all: Vec<_> = snap
         .order
         .iter()
@@ -254,12 +312,18 @@ struct LabelsQuery {
     version: Option<u64>,
 }
 
-/// Whether `If-None-Match` already names `etag`.
-fn not_modified(headers: &HeaderMap, etag: &str) -> bool {
+/// Whether `If-None-Match` already names `etag`: any of its entity tags (a list, possibly
+/// over several header lines) equal to ours by the weak comparison RFC 9110 §13.1.2
+/// prescribes for it (`W/"x"` matches `"x"`), or `*`.
+pub(super) fn not_modified(headers: &HeaderMap, etag: &str) -> bool {
+    let ours = etag.strip_prefix("W/").unwrap_or(etag);
     headers
-        .get(header::IF_NONE_MATCH)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.split(',').any(|t| t.trim() == etag || t.trim() == "*"))
+        .get_all(header::IF_NONE_MATCH)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .map(str::trim)
+        .any(|t| t == "*" || t.strip_prefix("W/").unwrap_or(t) == ours)
 }
 
 fn with_etag(etag: &str, headers: &HeaderMap, body: impl FnOnce() -> Vec<u8>) -> Response {

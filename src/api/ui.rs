@@ -94,19 +94,19 @@ fn body_tag(bytes: &[u8]) -> String {
     format!("\"b{h:016x}\"")
 }
 
-fn if_none_match(headers: &HeaderMap, etag: &str) -> bool {
-    headers
-        .get(header::IF_NONE_MATCH)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.split(',').any(|t| t.trim() == etag || t.trim() == "*"))
-}
+use super::routes::not_modified as if_none_match;
 
 /// Gives a successful JSON answer to a GET that carries no ETag one (a hash of its body), and
 /// turns it into 304 when the request's `If-None-Match` names it. Answers with an ETag of
 /// their own (labels, stats) pass through untouched, and so does everything not JSON.
 pub async fn etag_for_json(req: Request, next: Next) -> Response {
     let is_get = req.method() == Method::GET;
-    let inm = req.headers().get(header::IF_NONE_MATCH).cloned();
+    let inm: Vec<HeaderValue> = req
+        .headers()
+        .get_all(header::IF_NONE_MATCH)
+        .iter()
+        .cloned()
+        .collect();
     let r = next.run(req).await;
     let json = r
         .headers()
@@ -134,8 +134,8 @@ pub async fn etag_for_json(req: Request, next: Next) -> Response {
         return Response::from_parts(parts, Body::from(bytes));
     };
     let mut headers = HeaderMap::new();
-    if let Some(v) = inm {
-        headers.insert(header::IF_NONE_MATCH, v);
+    for v in inm {
+        headers.append(header::IF_NONE_MATCH, v);
     }
     if if_none_match(&headers, &tag) {
         return (StatusCode::NOT_MODIFIED, [(header::ETAG, value)]).into_response();

@@ -154,6 +154,8 @@ impl Writer {
         let mut fresh: Vec<(usize, u64)> = Vec::new();
         // Frames each task would hold with the request's new episodes.
         let mut task_frames: HashMap<&str, usize> = HashMap::new();
+        // The LeRobot places taken in each task the request adds to (built on first need).
+        let mut places: HashMap<&str, DatasetPlaces> = HashMap::new();
         for (i, (e, line)) in episodes.iter().enumerate() {
             if let Some(first) = seen.insert(&e.id, *line) {
                 let where_ = first.map_or(String::new(), |l| format!("; first seen on line {l}"));
@@ -174,7 +176,7 @@ impl Writer {
                 let m = self.tasks[task].members[*slot as usize]
                     .as_ref()
                     .ok_or_else(|| CorpusError::NotFound(e.id.clone()))?;
-                if *m.episode == *e {
+                if m.episode.same_content(e) {
                     outcome.push(IngestedEpisode {
                         episode_id: e.id.clone(),
                         status: "unchanged",
@@ -188,6 +190,14 @@ impl Writer {
                 });
             }
             check_task_dim(&mut task_dim, e).map_err(|err| CorpusError::Input(at(err, *line)))?;
+            if e.lerobot_index().is_some() || e.dataset_indices().is_some() {
+                let task_places = places
+                    .entry(&e.task)
+                    .or_insert_with(|| DatasetPlaces::of(self.tasks.get(&e.task)));
+                task_places
+                    .admit(e)
+                    .map_err(|err| CorpusError::Input(at(err, *line)))?;
+            }
             let held = task_frames
                 .entry(&e.task)
                 .or_insert_with(|| self.tasks.get(&e.task).map_or(0, |t| t.kept.frames()));
@@ -304,5 +314,66 @@ impl Writer {
             Ok(v) => Arc::clone(&v.latest),
             Err(p) => Arc::clone(&p.into_inner().latest),
         }
+    }
+}
+
+/// The LeRobot places of a task's episodes: which `meta.episode_index` each holds and which
+/// dataset indices its frames take. An export writes one row per (episode_index, dataset
+/// index), so a second episode at a taken place could never be exported; it is refused at
+/// ingest, naming the episode that holds the place.
+struct DatasetPlaces {
+    by_index: HashMap<u64, String>,
+    /// Start of each episode's dataset indices → (end, episode id).
+    ranges: BTreeMap<u64, (u64, String)>,
+}
+
+impl DatasetPlaces {
+    fn of(task: Option<&TaskState>) -> Self {
+        let mut p = DatasetPlaces {
+            by_index: HashMap::new(),
+            ranges: BTreeMap::new(),
+        };
+        for m in task.into_iter().flat_map(|t| t.members.iter().flatten()) {
+            // Stores written before these checks may hold clashes: the first one keeps
+            // the place, as the export would refuse the second anyway.
+            let _ = p.admit(&m.episode);
+        }
+        p
+    }
+
+    /// Takes `e`'s places, or says which episode holds one of them.
+    fn admit(&mut self, e: &Episode) -> Result<(), InputError> {
+        if let Some(i) = e.lerobot_index() {
+            if let Some(holder) = self.by_index.get(&i) {
+                return Err(InputError::new(
+                    InputErrorKind::EpisodeIndexTaken,
+                    format!(
+                        "is {i}, which episode {holder:?} of task {:?} already has: a LeRobot export could not write both; give each episode of a dataset its own episode_index, or put the other dataset under another task",
+                        e.task
+                    ),
+                )
+                .episode(&e.id)
+                .field("meta.episode_index"));
+            }
+        }
+        if let Some(r) = e.dataset_indices() {
+            let before = self.ranges.range(..r.end).next_back();
+            if let Some((&from, (end, holder))) = before.filter(|(_, (end, _))| *end > r.start) {
+                return Err(InputError::new(
+                    InputErrorKind::DatasetIndexOverlap,
+                    format!(
+                        "gives this episode's {} frames the dataset indices {}..{}, which overlap {}..{end} of episode {holder:?} of task {:?}: a LeRobot export could not write both",
+                        e.num_frames, r.start, r.end, from, e.task
+                    ),
+                )
+                .episode(&e.id)
+                .field("meta.dataset_from_index"));
+            }
+            self.ranges.insert(r.start, (r.end, e.id.clone()));
+        }
+        if let Some(i) = e.lerobot_index() {
+            self.by_index.insert(i, e.id.clone());
+        }
+        Ok(())
     }
 }

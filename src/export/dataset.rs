@@ -87,6 +87,7 @@ pub fn relabel(
     dataset: &Dataset,
     out: &Path,
 ) -> Result<DatasetSummary, ExportError> {
+    super::check_ranges(corpus)?;
     let dense = dense_labels(corpus)?;
     let labels = labels_by_dataset_episode(corpus, places, dataset, &dense)?;
     let ranks: BTreeMap<u64, usize> = dataset

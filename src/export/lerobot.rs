@@ -235,15 +235,7 @@ pub(crate) fn in_dataset_order<'a>(
             });
         }
     }
-    if let Some((p, e)) = eps.last() {
-        if p.from_index.saturating_add(e.num_frames) > i64::MAX as u64
-            || p.episode_index > i64::MAX as u64
-        {
-            return Err(ExportError::IndexOutOfRange {
-                episode: e.labels.episode_id.clone(),
-            });
-        }
-    }
+    // Every place is inside 0 … 2^53 − 1 (`lerobot_places`), so the int64 casts below are exact.
     Ok(eps)
 }
 

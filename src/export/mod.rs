@@ -28,7 +28,7 @@ pub mod resolution;
 use std::collections::{BTreeMap, HashMap};
 
 use crate::corpus::Snapshot;
-use crate::model::{Labels, Params};
+use crate::model::{Labels, Params, MAX_DATASET_INDEX, MAX_NUM_FRAMES};
 
 /// Why an export could not be made. Each names what to change.
 #[derive(Debug, thiserror::Error)]
@@ -61,8 +61,8 @@ pub enum ExportError {
         second: String,
         second_from: u64,
     },
-    #[error("episode {episode:?}: its episode_index or dataset index does not fit LeRobot's int64 columns")]
-    IndexOutOfRange { episode: String },
+    #[error("episode {episode:?}: {what}; the export writes no wrong index — delete the episode and ingest it again with the value in range")]
+    IndexOutOfRange { episode: String, what: String },
     #[error("episode {id:?} is labelled as LeRobot episode {episode_index}, which the dataset does not have; export only this dataset's episodes (--task) or fix their meta.episode_index (--episode-map)")]
     NotInDataset { id: String, episode_index: u64 },
     #[error("episode {id:?} (LeRobot episode {episode_index}) was stored with {stored} frames but the dataset's episode has {dataset}: it was imported from another dataset or another version of it")]
@@ -316,7 +316,30 @@ pub fn lerobot_places(
     chosen.sort_by_key(|c| c.0);
     let mut out = HashMap::with_capacity(chosen.len());
     let mut running = 0u64;
+    let out_of_range = |id: &str, what: String| ExportError::IndexOutOfRange {
+        episode: id.to_string(),
+        what,
+    };
     for (i, w) in chosen.iter().enumerate() {
+        if w.0 > MAX_DATASET_INDEX {
+            return Err(out_of_range(
+                w.2,
+                format!("its episode_index {} is past 2^53 − 1", w.0),
+            ));
+        }
+        let from = w.1.unwrap_or(running);
+        if from
+            .checked_add(w.3)
+            .is_none_or(|end| end > MAX_DATASET_INDEX + 1)
+        {
+            return Err(out_of_range(
+                w.2,
+                format!(
+                    "its {} frames from dataset index {from} reach past 2^53 − 1",
+                    w.3
+                ),
+            ));
+        }
         if i > 0 && chosen[i - 1].0 == w.0 {
             return Err(ExportError::DuplicateEpisodeIndex {
                 index: w.0,
@@ -328,10 +351,18 @@ pub fn lerobot_places(
             w.2.to_string(),
             LerobotPlace {
                 episode_index: w.0,
-                from_index: w.1.unwrap_or(running),
+                from_index: from,
             },
         );
-        running += w.3;
+        running = running
+            .checked_add(w.3)
+            .filter(|&r| r <= MAX_DATASET_INDEX + 1)
+            .ok_or_else(|| {
+                out_of_range(
+                    w.2,
+                    "the dataset indices of the episodes up to it run past 2^53 − 1".into(),
+                )
+            })?;
     }
     Ok(out)
 }
@@ -339,12 +370,37 @@ pub fn lerobot_places(
 /// One file of an export: its path relative to the output, and its bytes.
 pub type ExportFile = (String, Vec<u8>);
 
+/// Refuses an episode whose recording length or frame indices are out of SPEC's ranges
+/// (possible only in a store written before ingest enforced them): an export would write
+/// wrapped or negative indices for it.
+pub fn check_ranges(corpus: &ExportCorpus) -> Result<(), ExportError> {
+    for (_, e) in corpus.episodes_in_order() {
+        let last = e.labels.frame_index.last().copied().unwrap_or(0);
+        let what = if e.num_frames == 0 || e.num_frames > MAX_NUM_FRAMES {
+            format!("its num_frames {} is outside 1 … 2^24", e.num_frames)
+        } else if last >= e.num_frames {
+            format!(
+                "its frame_index {last} is not below its num_frames {}",
+                e.num_frames
+            )
+        } else {
+            continue;
+        };
+        return Err(ExportError::IndexOutOfRange {
+            episode: e.labels.episode_id.clone(),
+            what,
+        });
+    }
+    Ok(())
+}
+
 /// Builds the files of an export.
 pub fn render(
     corpus: &ExportCorpus,
     format: Format,
     map: Option<&EpisodeMap>,
 ) -> Result<Vec<ExportFile>, ExportError> {
+    check_ranges(corpus)?;
     match format {
         Format::Jsonl => Ok(vec![("labels.jsonl".into(), jsonl(corpus))]),
         Format::Lerobot => {

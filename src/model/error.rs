@@ -22,6 +22,12 @@ pub enum InputErrorKind {
     BadEncoding,
     DuplicateEpisode,
     EmptyEpisode,
+    /// `meta.episode_index` or `meta.dataset_from_index` out of range or not an integer.
+    BadMeta,
+    /// `meta.episode_index` already belongs to another episode of the task.
+    EpisodeIndexTaken,
+    /// The dataset indices of `meta.dataset_from_index` overlap another episode's.
+    DatasetIndexOverlap,
 }
 
 impl InputErrorKind {
@@ -41,6 +47,9 @@ impl InputErrorKind {
             InputErrorKind::BadEncoding => "bad_encoding",
             InputErrorKind::DuplicateEpisode => "duplicate_episode",
             InputErrorKind::EmptyEpisode => "empty_episode",
+            InputErrorKind::BadMeta => "bad_meta",
+            InputErrorKind::EpisodeIndexTaken => "episode_index_taken",
+            InputErrorKind::DatasetIndexOverlap => "dataset_index_overlap",
         }
     }
 }
@@ -58,7 +67,7 @@ pub struct InputError {
 }
 
 impl InputError {
-    pub(super) fn new(kind: InputErrorKind, message: impl Into<String>) -> Self {
+    pub(crate) fn new(kind: InputErrorKind, message: impl Into<String>) -> Self {
         InputError {
             kind,
             line: None,
@@ -69,17 +78,17 @@ impl InputError {
         }
     }
 
-    pub(super) fn field(mut self, field: &str) -> Self {
+    pub(crate) fn field(mut self, field: &str) -> Self {
         self.field = Some(field.to_string());
         self
     }
 
-    pub(super) fn frame(mut self, frame: usize) -> Self {
+    pub(crate) fn frame(mut self, frame: usize) -> Self {
         self.frame = Some(frame);
         self
     }
 
-    pub(super) fn episode(mut self, id: &str) -> Self {
+    pub(crate) fn episode(mut self, id: &str) -> Self {
         self.episode = Some(id.to_string());
         self
     }

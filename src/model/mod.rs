@@ -22,6 +22,22 @@ pub const MAX_ID_LEN: usize = 128;
 /// A vector whose L2 norm is below this cannot be normalised and is refused.
 pub const MIN_NORM: f64 = 1e-12;
 
+// The ranges of the integers an episode carries (SPEC §4, the README's formats, OpenAPI).
+// Each is enforced by `validate`, the one door of every input (JSON, NDJSON, MCAP metadata,
+// LeRobot import), and checked again by the exports before they write an index.
+
+/// The most frames a recording may have: `num_frames ≤ 2^24` (16,777,216 frames, 155 hours at
+/// 30 fps), so every `frame_index` is below it. A dataset-resolution export writes a row per
+/// recording frame, so this also bounds what one episode can make an export allocate, and
+/// every frame index is an integer that an f32 and a JSON number hold exactly.
+pub const MAX_NUM_FRAMES: u64 = 1 << 24;
+/// The largest `meta.episode_index`, and the largest dataset-wide frame index an episode may
+/// reach (`meta.dataset_from_index + num_frames − 1`): 2^53 − 1, the largest integer a JSON
+/// number holds exactly, far inside the int64 columns LeRobot and openpi read.
+pub const MAX_DATASET_INDEX: u64 = (1 << 53) - 1;
+/// The largest embedding dimension (`dim`, or the length of each `embeddings` row).
+pub const MAX_DIM: usize = 1 << 16;
+
 /// An episode as written in the JSON Lines input (SPEC §4), before validation.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -148,6 +164,40 @@ impl Episode {
         self
     }
 
+    /// Whether `other` is this episode sent again: every field equal, and the embeddings
+    /// equal to within the rounding of their normalisation — at most 4 units in the last
+    /// place of f32 (1 of f16 when the corpus holds f16) per component. A rig that
+    /// normalises its vectors before sending gets, from urvc's own normalisation, values a
+    /// few units in the last place from the ones first stored; two recordings never agree
+    /// that closely on every component of every frame.
+    pub fn same_content(&self, other: &Episode) -> bool {
+        if self == other {
+            return true;
+        }
+        if self.id != other.id
+            || self.task != other.task
+            || self.dim != other.dim
+            || self.frame_index != other.frame_index
+            || self.num_frames != other.num_frames
+            || self.progress_true != other.progress_true
+            || self.meta != other.meta
+            || self.embeddings.len() != other.embeddings.len()
+            || self.embeddings.precision() != other.embeddings.precision()
+        {
+            return false;
+        }
+        let (rel, abs) = match self.embeddings.precision() {
+            Precision::F32 => (f32::EPSILON * 4.0, f32::MIN_POSITIVE),
+            Precision::F16 => (1.0 / 1024.0, 1.0 / 16_777_216.0),
+        };
+        (0..self.len()).all(|k| {
+            let (a, b) = (self.frame(k), other.frame(k));
+            a.iter()
+                .zip(b.iter())
+                .all(|(&x, &y)| (x - y).abs() <= rel * x.abs().max(y.abs()) + abs)
+        })
+    }
+
     /// Time labels `g_k = (idx_k + 1) / T` (SPEC §2).
     pub fn time_labels(&self) -> Vec<f64> {
         time_labels(&self.frame_index, self.num_frames)
@@ -156,6 +206,13 @@ impl Episode {
     /// `meta.episode_index` when it is a non-negative integer (the user's LeRobot index).
     pub fn lerobot_index(&self) -> Option<u64> {
         self.meta.as_ref()?.get("episode_index")?.as_u64()
+    }
+
+    /// The dataset-wide indices of the recording's frames, `meta.dataset_from_index ..
+    /// + num_frames`, when the meta gives where it starts.
+    pub fn dataset_indices(&self) -> Option<std::ops::Range<u64>> {
+        let from = self.meta.as_ref()?.get("dataset_from_index")?.as_u64()?;
+        Some(from..from.saturating_add(self.num_frames))
     }
 
     /// The record that, validated again, gives this episode (embeddings as nested arrays).

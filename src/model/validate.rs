@@ -17,17 +17,28 @@ pub fn is_valid_id(id: &str) -> bool {
 
 /// Parses one episode from JSON text and validates it.
 pub fn parse_episode(text: &str) -> Result<Episode, InputError> {
-    let record: EpisodeRecord = serde_json::from_str(text).map_err(|e| json_error(text, &e))?;
+    let mut de = serde_json::Deserializer::from_str(text);
+    let record: EpisodeRecord =
+        serde_path_to_error::deserialize(&mut de).map_err(|e| json_error(text, &e))?;
+    de.end().map_err(|e| {
+        InputError::new(
+            InputErrorKind::BadJson,
+            format!("{}; one episode is one JSON object", plain(&e.to_string())),
+        )
+    })?;
     validate(record)
 }
 
-/// Turns a serde error into an [`InputError`], naming the episode if its id can still be read.
-fn json_error(text: &str, err: &serde_json::Error) -> InputError {
+/// Turns a serde error into an [`InputError`] that names the field (and the frame, for an
+/// element of a per-frame array) where the path says, and the episode if its id can still
+/// be read.
+fn json_error(text: &str, err: &serde_path_to_error::Error<serde_json::Error>) -> InputError {
     #[derive(Deserialize)]
     struct IdOnly {
         episode_id: Option<serde_json::Value>,
     }
-    let msg = err.to_string();
+    let inner = err.inner();
+    let msg = plain(&inner.to_string());
     let kind = if msg.starts_with("unknown field") {
         InputErrorKind::UnknownField
     } else if msg.starts_with("missing field") {
@@ -36,6 +47,22 @@ fn json_error(text: &str, err: &serde_json::Error) -> InputError {
         InputErrorKind::BadJson
     };
     let mut e = InputError::new(kind, msg);
+    let mut segments = err.path().iter();
+    if let Some(serde_path_to_error::Segment::Map { key }) = segments.next() {
+        e = e.field(key);
+        // `embeddings[k][c]`, `frame_index[k]`, `progress_true[k]`: element k is frame k.
+        if let Some(serde_path_to_error::Segment::Seq { index }) = segments.next() {
+            e = e.frame(*index);
+        }
+    }
+    if e.field.is_none() && kind == InputErrorKind::BadJson && inner.is_syntax() {
+        e.message = format!(
+            "{} (line {}, column {})",
+            e.message,
+            inner.line(),
+            inner.column()
+        );
+    }
     if let Ok(IdOnly {
         episode_id: Some(serde_json::Value::String(id)),
     }) = serde_json::from_str::<IdOnly>(text)
@@ -43,6 +70,21 @@ fn json_error(text: &str, err: &serde_json::Error) -> InputError {
         e = e.episode(&id);
     }
     e
+}
+
+/// serde's message in the words of the format: without the position (the field is named
+/// instead) and with JSON's names for Rust's types.
+fn plain(msg: &str) -> String {
+    let msg = match msg.rfind(" at line ") {
+        Some(i) => &msg[..i],
+        None => msg,
+    };
+    msg.replace("expected u64", "expected a non-negative integer")
+        .replace("expected usize", "expected a non-negative integer")
+        .replace("expected f32", "expected a number")
+        .replace("expected f64", "expected a number")
+        .replace("expected a sequence", "expected an array")
+        .replace("expected struct EpisodeRecord", "expected a JSON object")
 }
 
 /// Validates a record: id, task, embeddings (decoded and L2-normalised), frame indices,
@@ -147,6 +189,18 @@ pub fn validate(record: EpisodeRecord) -> Result<Episode, InputError> {
         }
     };
     let last = frame_index[n - 1];
+    if last >= MAX_NUM_FRAMES {
+        return Err(with_ep(
+            InputError::new(
+                InputErrorKind::BadFrameIndex,
+                format!(
+                    "is {last}; frame indices must be below {MAX_NUM_FRAMES} (2^24), the most frames a recording may have"
+                ),
+            )
+            .field("frame_index")
+            .frame(n - 1),
+        ));
+    }
     let num_frames = match record.num_frames {
         None => last + 1,
         Some(t) => {
@@ -159,9 +213,19 @@ pub fn validate(record: EpisodeRecord) -> Result<Episode, InputError> {
                     .field("num_frames"),
                 ));
             }
+            if t > MAX_NUM_FRAMES {
+                return Err(with_ep(
+                    InputError::new(
+                        InputErrorKind::BadNumFrames,
+                        format!("is {t}; a recording has at most {MAX_NUM_FRAMES} (2^24) frames"),
+                    )
+                    .field("num_frames"),
+                ));
+            }
             t
         }
     };
+    check_lerobot_meta(record.meta.as_ref(), num_frames).map_err(with_ep)?;
     if let Some(p) = &record.progress_true {
         if p.len() != n {
             return Err(with_ep(
@@ -192,6 +256,42 @@ pub fn validate(record: EpisodeRecord) -> Result<Episode, InputError> {
     })
 }
 
+/// `meta.episode_index` and `meta.dataset_from_index`, which the LeRobot and openpi exports
+/// write as int64 indices, must be integers in range; the rest of `meta` is free-form.
+fn check_lerobot_meta(meta: Option<&serde_json::Value>, num_frames: u64) -> Result<(), InputError> {
+    let Some(meta) = meta.and_then(serde_json::Value::as_object) else {
+        return Ok(());
+    };
+    let integer = |key: &str, max: u64, why: &str| -> Result<(), InputError> {
+        let Some(v) = meta.get(key) else {
+            return Ok(());
+        };
+        match v.as_u64() {
+            Some(i) if i <= max => Ok(()),
+            Some(i) => Err(InputError::new(
+                InputErrorKind::BadMeta,
+                format!("is {i}; it must be at most {max}{why}"),
+            )
+            .field(&format!("meta.{key}"))),
+            None => Err(InputError::new(
+                InputErrorKind::BadMeta,
+                format!("is {v}; it must be an integer 0 … {max} (the episode's place in its LeRobot dataset)"),
+            )
+            .field(&format!("meta.{key}"))),
+        }
+    };
+    integer(
+        "episode_index",
+        MAX_DATASET_INDEX,
+        " (2^53 − 1, the largest integer JSON holds exactly)",
+    )?;
+    integer(
+        "dataset_from_index",
+        MAX_DATASET_INDEX + 1 - num_frames,
+        &format!(" so that its {num_frames} frames' dataset indices stay at most 2^53 − 1"),
+    )
+}
+
 fn flatten_rows(rows: Vec<Vec<f32>>) -> Result<(usize, Vec<f32>), InputError> {
     let dim = rows.first().map_or(0, Vec::len);
     if rows.is_empty() {
@@ -203,6 +303,14 @@ fn flatten_rows(rows: Vec<Vec<f32>>) -> Result<(usize, Vec<f32>), InputError> {
                 .field("embeddings")
                 .frame(0),
         );
+    }
+    if dim > MAX_DIM {
+        return Err(InputError::new(
+            InputErrorKind::BadEmbedding,
+            format!("has {dim} values; an embedding has at most {MAX_DIM}"),
+        )
+        .field("embeddings")
+        .frame(0));
     }
     let mut flat = Vec::with_capacity(rows.len() * dim);
     for (k, row) in rows.into_iter().enumerate() {
@@ -228,11 +336,13 @@ fn decode_b64(
     dim: Option<usize>,
 ) -> Result<(usize, Vec<f32>), InputError> {
     let dim = match dim {
-        Some(d) if d > 0 => d,
-        Some(_) => {
-            return Err(
-                InputError::new(InputErrorKind::BadEncoding, "must be at least 1").field("dim"),
+        Some(d) if (1..=MAX_DIM).contains(&d) => d,
+        Some(d) => {
+            return Err(InputError::new(
+                InputErrorKind::BadEncoding,
+                format!("is {d}; it must be 1 … {MAX_DIM}"),
             )
+            .field("dim"))
         }
         None => {
             return Err(InputError::new(
