@@ -224,6 +224,68 @@ fn mutated_episode_json_never_panics() {
         .expect("episode JSON");
 }
 
+/// Integers at and past the edges of SPEC §4's ranges (0, 2^24 − 1, 2^24, 2^53 − 1, 2^53,
+/// 2^63, 2^64 − 1, 2^64, negative, fractional) in every integer field: each episode is refused
+/// naming that field, or accepted holding every invariant, ranges included.
+#[test]
+fn integers_at_the_edges_are_refused_by_field_or_in_range() {
+    let edges = [
+        "0",
+        "1",
+        "16777215",
+        "16777216",
+        "16777217",
+        "9007199254740991",
+        "9007199254740992",
+        "9223372036854775808",
+        "18446744073709551615",
+        "18446744073709551616",
+        "-1",
+        "1.5",
+        "1e3",
+        "\"7\"",
+        "null",
+    ];
+    let pick = || proptest::sample::select(edges.to_vec());
+    runner()
+        .run(
+            &(pick(), pick(), pick(), pick(), pick(), 0usize..5),
+            |(last_frame, num_frames, episode_index, from, dim, which)| {
+                let row = "[0.5, -0.25, 0.125, 1.0]";
+                // One field at an edge at a time (the others valid), then all at once.
+                let field = ["frame_index", "num_frames", "meta.episode_index", "meta.dataset_from_index", "dim"];
+                let fi = if which == 0 { last_frame } else { "2" };
+                let nf = if which == 1 { num_frames } else { "40" };
+                let ei = if which == 2 { episode_index } else { "3" };
+                let fr = if which == 3 { from } else { "100" };
+                let text = if which == 4 {
+                    format!(
+                        r#"{{"episode_id": "edge", "embeddings_b64": "AAAAPwAAgL4AAAA+AACAPw==", "dtype": "f32", "dim": {dim}}}"#
+                    )
+                } else {
+                    format!(
+                        r#"{{"episode_id": "edge", "embeddings": [{row}, {row}, {row}], "frame_index": [0, 1, {fi}], "num_frames": {nf}, "meta": {{"episode_index": {ei}, "dataset_from_index": {fr}}}}}"#
+                    )
+                };
+                match parse_episode(&text) {
+                    Ok(e) => assert_valid_episode(&e),
+                    Err(err) => {
+                        let named = err.field.as_deref().unwrap_or("");
+                        // `frame_index` [0, 1, 0] or [0, 1, 1] is refused as not increasing,
+                        // `num_frames` ≤ 2 as too small for frame 2: the field is named either way.
+                        let want = field[which];
+                        let ok = named == want
+                            || (which == 0 && named == "num_frames")
+                            || (which == 3 && named == "meta.dataset_from_index");
+                        prop_assert!(ok, "{text}: refused naming {named:?}, not {want}: {err}");
+                    }
+                }
+                Ok(())
+            },
+        )
+        .expect("integers at the edges");
+}
+
 #[test]
 fn mutated_ndjson_never_panics() {
     let seeds = episode_seeds();

@@ -107,7 +107,8 @@ impl Episode {
 
     /// Checks the invariants every validated episode holds (SPEC §2): a valid id, at least
     /// one frame, `n × D` values with rows of unit norm (to 1e-3, which f16 rows also meet),
-    /// strictly increasing frame indices below `T`, and one `progress_true` per frame. The
+    /// strictly increasing frame indices below `T`, every integer in its range (`T ≤ 2^24`,
+    /// LeRobot indices ≤ 2^53 − 1), and one `progress_true` per frame. The
     /// fuzz targets and tests hold every accepted input to it; the message names what fails.
     pub fn check_invariants(&self) -> Result<(), String> {
         if !is_valid_id(&self.id) {
@@ -143,6 +144,28 @@ impl Episode {
                 "num_frames {} is not past every frame index",
                 self.num_frames
             ));
+        }
+        if self.num_frames > MAX_NUM_FRAMES || self.dim > MAX_DIM {
+            return Err(format!(
+                "num_frames {} or dim {} past its range",
+                self.num_frames, self.dim
+            ));
+        }
+        if let Some(m) = self.meta.as_ref().and_then(serde_json::Value::as_object) {
+            let ok = |key: &str| m.get(key).is_none_or(|v| v.as_u64().is_some());
+            if !ok("episode_index") || !ok("dataset_from_index") {
+                return Err(format!(
+                    "meta {:?} has a LeRobot index that is not an integer",
+                    m
+                ));
+            }
+            if self.lerobot_index().is_some_and(|i| i > MAX_DATASET_INDEX)
+                || self
+                    .dataset_indices()
+                    .is_some_and(|r| r.end > MAX_DATASET_INDEX + 1)
+            {
+                return Err("a LeRobot index past 2^53 − 1".into());
+            }
         }
         if let Some(p) = &self.progress_true {
             if p.len() != self.len() {
