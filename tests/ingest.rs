@@ -522,6 +522,32 @@ fn embed_command_writes_an_episode_and_exits_2_on_bad_input() {
         ("cli-1", "t", 10)
     );
 
+    // No --episode-id: the recording's `urvc.episode_id` metadata, else the file's stem.
+    let named = tmp.path().join("rig7-take3.mcap");
+    std::fs::copy(dir.join("ros2_embeddings.mcap"), &named).unwrap();
+    for (input, want) in [
+        (named.clone(), "rig7-take3"),
+        (dir.join("foxglove_json.mcap"), "fox-json-1"),
+    ] {
+        let out = tmp.path().join("by_default.jsonl");
+        let mut cmd = Command::new(bin);
+        cmd.args(["embed", "--input"])
+            .arg(&input)
+            .arg("--output")
+            .arg(&out);
+        if want == "fox-json-1" {
+            cmd.arg("--model").arg(data_dir().join("tiny_encoder.onnx"));
+        }
+        let run = cmd.output().unwrap();
+        assert!(
+            run.status.success(),
+            "{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        let ep = urvc::model::parse_episode(std::fs::read_to_string(&out).unwrap().trim()).unwrap();
+        assert_eq!(ep.id, want, "{}", input.display());
+    }
+
     let run = Command::new(bin)
         .args(["embed", "--input"])
         .arg(dir.join("no_image.mcap"))

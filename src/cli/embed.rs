@@ -30,7 +30,7 @@ pub struct EmbedArgs {
     /// Frames kept per second of log time (0 keeps every frame).
     #[arg(long, default_value_t = urvc::ingest::McapOptions::default().fps)]
     pub fps: f64,
-    /// Episode id; default the recording's `urvc.episode_id` metadata.
+    /// Episode id; default the recording's `urvc.episode_id` metadata, else the file's stem.
     #[arg(long)]
     pub episode_id: Option<String>,
     /// Task; default the recording's `urvc.task` metadata, else "default".
@@ -50,10 +50,16 @@ pub fn run(a: EmbedArgs) -> Result<()> {
     } = a;
     use urvc::ingest::IngestError;
     let encoder = encoder.load(None)?;
+    // A recording that names no episode is called after its file, as users expect.
+    let stem = input
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .filter(|s| urvc::model::is_valid_id(s));
     let opts = urvc::ingest::McapOptions {
         topics,
         fps,
         episode_id,
+        fallback_episode_id: stem,
         task,
     };
     let bar = ProgressBar::new(0).with_style(

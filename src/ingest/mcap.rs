@@ -40,8 +40,10 @@ pub struct McapOptions {
     /// Frames kept per second of log time: the first message of each `1/fps` interval after
     /// the topic's first message. 0 keeps every message.
     pub fps: f64,
-    /// The episode id; default the metadata key `urvc.episode_id`.
+    /// The episode id; default the metadata key `urvc.episode_id`, else `fallback_episode_id`.
     pub episode_id: Option<String>,
+    /// The id of a recording that names none (`urvc embed` gives the file's stem).
+    pub fallback_episode_id: Option<String>,
     /// The task; default the metadata key `urvc.task`, else the default task.
     pub task: Option<String>,
 }
@@ -52,6 +54,7 @@ impl Default for McapOptions {
             topics: Vec::new(),
             fps: super::DEFAULT_FPS,
             episode_id: None,
+            fallback_episode_id: None,
             task: None,
         }
     }
@@ -303,6 +306,7 @@ fn read_episode(
         .episode_id
         .clone()
         .or_else(|| metadata.get(META_EPISODE_ID).cloned())
+        .or_else(|| opts.fallback_episode_id.clone())
         .ok_or(IngestError::NoEpisodeId)?;
     let task = opts
         .task
