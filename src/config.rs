@@ -5,7 +5,8 @@
 //! Every key has one environment variable, `URVC_` + the key in upper case (keys are unique
 //! across sections): `URVC_LISTEN`, `URVC_DATA_DIR`, `URVC_MAX_BODY_BYTES`, `URVC_TOKEN`,
 //! `URVC_KEEP_VERSIONS`, `URVC_DIAGNOSTICS`, `URVC_DIAGNOSTICS_MAX_EPISODES`, `URVC_AUTH_READ`,
-//! `URVC_MAX_QUEUED_WRITES`,
+//! `URVC_MAX_QUEUED_WRITES`, `URVC_HEADER_TIMEOUT_SECS`, `URVC_BODY_IDLE_TIMEOUT_SECS`,
+//! `URVC_BODY_TIMEOUT_SECS`, `URVC_SHUTDOWN_GRACE_SECS`,
 //! `URVC_CORS_ORIGINS` (comma-separated), `URVC_ENGINE`, `URVC_AUTO_SWITCH_FRAMES`,
 //! `URVC_CHECKPOINT_EVERY`, `URVC_TAU`,
 //! `URVC_RHO`, `URVC_TOP_M` (`none` for uncapped), `URVC_HORIZON`, `URVC_POSITIVE_FRAC`,
@@ -113,6 +114,17 @@ pub struct ServerConfig {
     pub max_queued_writes: usize,
     /// Origins that browsers may call the API from; empty sends no CORS headers at all.
     pub cors_origins: Vec<String>,
+    /// Seconds a client has to send a request's head (request line and headers), also on a
+    /// fresh or kept-alive connection that sends nothing; past it the connection is closed.
+    pub header_timeout_secs: u64,
+    /// Seconds a request body may go without a byte while the server waits for it; past it
+    /// the request is answered 408 and its write slot (and upload file) freed.
+    pub body_idle_timeout_secs: u64,
+    /// Seconds a whole request body may take from its head's arrival, however steady.
+    pub body_timeout_secs: u64,
+    /// Seconds a shutdown waits for open connections to finish their requests before it
+    /// closes them and exits.
+    pub shutdown_grace_secs: u64,
 }
 
 impl Default for ServerConfig {
@@ -131,6 +143,17 @@ impl Default for ServerConfig {
             auth_read: false,
             max_queued_writes: 64,
             cors_origins: Vec::new(),
+            // hyper's own default: a head is a few hundred bytes, so even a client on a bad
+            // link sends it in well under a second; 30 s only ever cuts off stalled ones.
+            header_timeout_secs: 30,
+            // A working client never pauses a minute mid-body (TCP itself retransmits for
+            // far less); one that does has stalled or gone, and holds a write slot.
+            body_idle_timeout_secs: 60,
+            body_timeout_secs: DEFAULT_BODY_TIMEOUT_SECS,
+            // Requests in this service answer in seconds (a write waits for its version's
+            // publication); 10 s lets them finish and leaves the stop's label save and
+            // checkpoint most of the 60 s docker/compose.yaml gives `docker stop`.
+            shutdown_grace_secs: 10,
         }
     }
 }
@@ -188,6 +211,12 @@ impl Default for EngineConfig {
         }
     }
 }
+
+/// Seconds a whole request body may take: 3 hours. The largest body is a recording of
+/// `mcap.max_recording_bytes` (4 GiB by default), and 4 GiB in 3 h is ~400 kB/s (~3.2 Mbit/s),
+/// the uplink of a rig on a shared lab Wi-Fi or a mobile link. Bodies slower than that are
+/// better split; a stalled one is cut long before by the idle limit.
+pub const DEFAULT_BODY_TIMEOUT_SECS: u64 = 3 * 60 * 60;
 
 /// Bound directions (`bench/RESULTS.md`, the write path at scale): 32 rather than 64:
 /// on the synthetic corpus a stream took 0.96× the time with 32 (the looser bounds cost
@@ -362,9 +391,10 @@ impl Config {
         self.check_server()
     }
 
-    /// The `[server]` keys of access and admission (auth, queued writes, CORS).
+    /// The `[server]` keys of access and admission (auth, queued writes, CORS, time limits).
     fn check_server(&self) -> Result<(), ConfigError> {
         let s = &self.server;
+        self.check_time_limits()?;
         if s.auth_read && s.token.is_none() {
             return Err(ConfigError::Invalid(
                 "server.auth_read = true needs a token (URVC_TOKEN or server.token): reads cannot require a token that does not exist".into(),
@@ -384,6 +414,53 @@ impl Config {
                     "server.cors_origins holds {o:?}; expected an origin like \"https://lab.example:8080\" (scheme and host, no path or trailing slash) or \"*\""
                 )));
             }
+        }
+        Ok(())
+    }
+
+    /// The `[server]` time limits: each at least a second (0 would cut off every client, or,
+    /// for the grace, every request in flight at a stop) and at most a bound past which the
+    /// value is a mistake (a unit slip: milliseconds written as seconds) rather than a limit.
+    fn check_time_limits(&self) -> Result<(), ConfigError> {
+        let s = &self.server;
+        let hour = 60 * 60;
+        for (key, value, max, what) in [
+            (
+                "header_timeout_secs",
+                s.header_timeout_secs,
+                hour,
+                "the time a client has to send a request's head",
+            ),
+            (
+                "body_idle_timeout_secs",
+                s.body_idle_timeout_secs,
+                hour,
+                "the longest pause in a request body",
+            ),
+            (
+                "body_timeout_secs",
+                s.body_timeout_secs,
+                7 * 24 * hour,
+                "the time a whole request body may take",
+            ),
+            (
+                "shutdown_grace_secs",
+                s.shutdown_grace_secs,
+                hour,
+                "the time a stop waits for requests in flight",
+            ),
+        ] {
+            if !(1..=max).contains(&value) {
+                return Err(ConfigError::Invalid(format!(
+                    "server.{key} is {value}; it must be 1–{max} seconds ({what})"
+                )));
+            }
+        }
+        if s.body_timeout_secs < s.body_idle_timeout_secs {
+            return Err(ConfigError::Invalid(format!(
+                "server.body_timeout_secs ({}) is below server.body_idle_timeout_secs ({}): the whole body cannot have less time than one pause in it",
+                s.body_timeout_secs, s.body_idle_timeout_secs
+            )));
         }
         Ok(())
     }
@@ -469,6 +546,18 @@ const ENV: &[(&str, EnvSetter)] = &[
     }),
     ("URVC_MAX_QUEUED_WRITES", |c, k, v| {
         set(&mut c.server.max_queued_writes, k, &v)
+    }),
+    ("URVC_HEADER_TIMEOUT_SECS", |c, k, v| {
+        set(&mut c.server.header_timeout_secs, k, &v)
+    }),
+    ("URVC_BODY_IDLE_TIMEOUT_SECS", |c, k, v| {
+        set(&mut c.server.body_idle_timeout_secs, k, &v)
+    }),
+    ("URVC_BODY_TIMEOUT_SECS", |c, k, v| {
+        set(&mut c.server.body_timeout_secs, k, &v)
+    }),
+    ("URVC_SHUTDOWN_GRACE_SECS", |c, k, v| {
+        set(&mut c.server.shutdown_grace_secs, k, &v)
     }),
     ("URVC_CORS_ORIGINS", |c, _, v| {
         c.server.cors_origins = comma_list(&v);
@@ -684,6 +773,80 @@ mod tests {
         )
         .unwrap_err();
         assert!(err.to_string().contains("URVC_TAU"), "{err}");
+    }
+
+    /// The `[server]` time limits: defaults, the environment over the file, and 0, absurd
+    /// values and a total below the idle limit refused by key.
+    #[test]
+    fn time_limits_come_from_file_and_env_and_bad_values_are_refused() {
+        let d = ServerConfig::default();
+        assert_eq!(
+            (
+                d.header_timeout_secs,
+                d.body_idle_timeout_secs,
+                d.body_timeout_secs,
+                d.shutdown_grace_secs
+            ),
+            (30, 60, 3 * 60 * 60, 10)
+        );
+        let dir = std::env::temp_dir().join(format!("urvc-config-time-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("c.toml");
+        std::fs::write(
+            &path,
+            "[server]\nheader_timeout_secs = 5\nbody_idle_timeout_secs = 7\nshutdown_grace_secs = 3\n",
+        )
+        .unwrap();
+        let env = |k: &str| match k {
+            "URVC_SHUTDOWN_GRACE_SECS" => Some("4".to_string()),
+            "URVC_BODY_TIMEOUT_SECS" => Some("600".to_string()),
+            _ => None,
+        };
+        let c = Config::load(Some(&path), env, &Overrides::default()).unwrap();
+        let s = &c.server;
+        assert_eq!(s.header_timeout_secs, 5);
+        assert_eq!(s.body_idle_timeout_secs, 7);
+        assert_eq!(s.body_timeout_secs, 600);
+        assert_eq!(
+            s.shutdown_grace_secs, 4,
+            "the environment overrides the file"
+        );
+        for (var, value, named) in [
+            (
+                "URVC_HEADER_TIMEOUT_SECS",
+                "0",
+                "server.header_timeout_secs is 0",
+            ),
+            (
+                "URVC_BODY_IDLE_TIMEOUT_SECS",
+                "0",
+                "server.body_idle_timeout_secs is 0",
+            ),
+            (
+                "URVC_SHUTDOWN_GRACE_SECS",
+                "86400",
+                "server.shutdown_grace_secs is 86400",
+            ),
+            (
+                "URVC_BODY_TIMEOUT_SECS",
+                "30",
+                "server.body_timeout_secs (30) is below server.body_idle_timeout_secs (60)",
+            ),
+            (
+                "URVC_HEADER_TIMEOUT_SECS",
+                "30s",
+                "URVC_HEADER_TIMEOUT_SECS",
+            ),
+        ] {
+            let err = Config::load(
+                None,
+                |k| (k == var).then(|| value.to_string()),
+                &Overrides::default(),
+            )
+            .unwrap_err();
+            assert!(err.to_string().contains(named), "{var}={value}: {err}");
+        }
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

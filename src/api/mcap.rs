@@ -184,7 +184,7 @@ fn options(rec: &Recordings, id: &str, query: Option<&str>) -> Result<McapOption
         topics: Vec::new(),
         fps: rec.fps,
         episode_id: Some(id.to_string()),
-        task: None,
+        ..McapOptions::default()
     };
     for (k, v) in pairs {
         match k.as_str() {
@@ -267,6 +267,11 @@ async fn receive(body: Body, path: &Path, limit: u64) -> Result<u64, ApiError> {
     let mut total = 0u64;
     while let Some(frame) = body.frame().await {
         let frame = frame.map_err(|e| {
+            // A stalled or too slow upload (server.body_*timeout_secs): 408, and the
+            // temporary file goes with the caller's guard.
+            if let Some(t) = super::timeouts::cause(&e) {
+                return t.to_api_error();
+            }
             ApiError::new(
                 StatusCode::BAD_REQUEST,
                 "bad_body",
@@ -440,11 +445,7 @@ async fn get_thumbnail(
     let hash = u64::from_str_radix(&info.content_hash, 16)
         .map_err(|e| internal("the episode's content hash", e))?;
     let etag = format!("\"t{hash:016x}-{frame}\"");
-    if headers
-        .get(header::IF_NONE_MATCH)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.split(',').any(|t| t.trim() == etag))
-    {
+    if super::routes::not_modified(&headers, &etag) {
         return Ok((
             StatusCode::NOT_MODIFIED,
             [(

@@ -4,6 +4,9 @@
 //! - [`routes`]: the handlers and ETags.
 //! - [`auth`]: the bearer-token checks of writes (and of reads with `server.auth_read`).
 //! - [`limits`]: the cap on writes in progress (503 + Retry-After) and opt-in CORS.
+//! - [`timeouts`]: the idle and total time limits of request bodies (408).
+//! - [`connections`]: the accept loop, the limit on a request head's time, and the shutdown
+//!   grace after which open connections are closed.
 //! - [`openapi`]: the OpenAPI document served at `/v1/openapi.json`.
 //! - [`metrics`]: the Prometheus text of `/metrics`.
 //! - [`mcap`]: recordings in (`POST /v1/episodes/{id}/mcap`) and frame thumbnails.
@@ -12,10 +15,12 @@
 //! - [`ui`]: the dashboard's routes, the retrieval view, and `/v1/export`.
 //!
 //! [`serve`] wires it together: open the store, rebuild the derived state, listen, and on
-//! SIGINT/SIGTERM stop accepting, let in-flight requests finish, drain the writer, exit.
+//! SIGINT/SIGTERM stop accepting, let in-flight requests finish (for at most
+//! `server.shutdown_grace_secs`), drain the writer, exit.
 
 pub mod auth;
 pub mod client;
+pub mod connections;
 pub mod diagnostics;
 pub mod error;
 pub mod limits;
@@ -23,6 +28,7 @@ pub mod mcap;
 pub mod metrics;
 pub mod openapi;
 pub mod routes;
+pub mod timeouts;
 pub mod ui;
 
 use std::future::Future;
@@ -211,6 +217,13 @@ pub async fn serve(
     });
     mcap::spawn_sweeper(&state);
     let app = routes::router(Arc::clone(&state), config.server.max_body_bytes);
+    let app = timeouts::with_body_deadlines(
+        app,
+        timeouts::BodyDeadlines::from_config(&config.server),
+        Arc::clone(&state),
+    );
+    let in_flight = connections::InFlight::default();
+    let app = in_flight.track(app);
     let listener = tokio::net::TcpListener::bind(&config.server.listen)
         .await
         .map_err(|source| ServeError::Bind {
@@ -233,11 +246,16 @@ pub async fn serve(
             }
         });
     }
-    axum::serve(listener, app)
-        .with_graceful_shutdown(shutdown)
-        .await?;
+    connections::serve(
+        listener,
+        app,
+        shutdown,
+        connections::ConnectionLimits::from_config(&config.server),
+        &in_flight,
+    )
+    .await;
     // Every connection is closed; dropping the last handles ends the writer after it has
-    // finished the writes it holds.
+    // finished the writes it holds (also those of requests the grace cut off).
     drop(state);
     drop(corpus);
     tokio::task::spawn_blocking(move || writer.join())

@@ -163,6 +163,9 @@ async fn reject_oversize(State(s): Shared, req: Request, next: Next) -> Response
 }
 
 fn body_error(r: &BytesRejection, limit: usize) -> ApiError {
+    if let Some(t) = super::timeouts::cause(r) {
+        return t.to_api_error();
+    }
     if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
         too_large(limit)
     } else {
