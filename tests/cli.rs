@@ -186,10 +186,10 @@ fn stats_prints_every_spec_metric_and_ground_truth() {
 }
 
 #[test]
-fn scaling_prints_a_table_and_json() {
+fn scaling_prints_json_on_stdout_and_a_table_on_stderr() {
     let dir = tempfile::tempdir().unwrap();
     let input = synth(dir.path(), "eps.jsonl", &[]);
-    let text = ok(&urvc(
+    let out = urvc(
         &[
             "scaling",
             "-i",
@@ -200,11 +200,14 @@ fn scaling_prints_a_table_and_json() {
             "3",
         ],
         None,
-    ));
-    let lines: Vec<&str> = text.lines().collect();
-    assert!(lines[0].contains("coverage_band@0.90"));
-    assert_eq!(lines.len(), 1 + 3 + 1, "{text}");
-    let rows: serde_json::Value = serde_json::from_str(lines[4]).unwrap();
+    );
+    let text = ok(&out);
+    let table = String::from_utf8_lossy(&out.stderr);
+    let lines: Vec<&str> = table.lines().filter(|l| !l.starts_with("urvc:")).collect();
+    assert!(lines[0].contains("coverage_band@0.90"), "{table}");
+    assert_eq!(lines.len(), 1 + 3, "{table}");
+    assert_eq!(text.lines().count(), 1, "stdout is the JSON only: {text}");
+    let rows: serde_json::Value = serde_json::from_str(text.trim()).unwrap();
     assert_eq!(rows.as_array().unwrap().len(), 3);
     assert_eq!(rows[2]["size"], 8);
     // The full corpus has one subset only: no spread.

@@ -96,6 +96,38 @@ fn stats_carry_the_verdict_and_diagnostics_of_urvc_stats() {
             d, &cli[0]["diagnostics"],
             "task {task}: served diagnostics equal urvc stats on the same episodes"
         );
+        // An episode's labels say whether its task's correction is informative.
+        let (s, labels) = server.get(&format!("/v1/episodes/{}/labels", order[0].episode_id));
+        assert_eq!(s, 200, "{labels}");
+        assert_eq!(
+            labels["informative"],
+            Value::Bool(informative),
+            "task {task}"
+        );
+        assert_eq!(labels["diagnostics_status"], "current", "task {task}");
+        // `urvc correct` says the same on stderr, in words, with what to try when not.
+        let input = tmp.path().join(format!("{task}.jsonl"));
+        std::fs::write(&input, service_support::ndjson(order)).expect("write");
+        let o = std::process::Command::new(service_support::BIN)
+            .args(["correct", "--input"])
+            .arg(&input)
+            .arg("--output")
+            .arg(tmp.path().join(format!("{task}-labels.jsonl")))
+            .output()
+            .expect("urvc correct");
+        assert!(o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        let verdict = if informative {
+            "informative"
+        } else {
+            "NOT informative"
+        };
+        let line = format!(
+            "urvc: task {task:?}: {verdict}: {}",
+            d["reason"].as_str().unwrap_or("")
+        );
+        assert!(err.lines().any(|l| l == line), "{line:?} not in: {err}");
+        assert_eq!(err.contains("try better embeddings"), !informative, "{err}");
     }
     // The all-tasks answer carries them too.
     let (s, all) = server.get("/v1/stats");
@@ -159,6 +191,9 @@ fn diagnostics_switched_off_are_answered_as_off() {
     assert_eq!(s, 200, "{v}");
     assert_eq!(v["diagnostics_status"], "off", "{v}");
     assert!(v["diagnostics"].is_null() && v["diagnostics_version"].is_null());
+    let (_, labels) = server.get(&format!("/v1/episodes/{}/labels", good[0].episode_id));
+    assert!(labels["informative"].is_null(), "{labels}");
+    assert_eq!(labels["diagnostics_status"], "off", "{labels}");
     assert_eq!(v["episodes"], 12, "the stats themselves are there");
 }
 

@@ -400,21 +400,29 @@ async fn get_labels(
         .get(&id)
         .ok_or_else(|| ApiError::not_found(&id))?;
     let up_to_date = is_latest && s.corpus.task_settled(&info.task);
+    // Whether labels of this task are worth training on travels with them: the task's
+    // verdict (`null` until its diagnostics are computed, or when they are off).
+    let diag = s.diagnostics.view(task);
+    let informative = diag.diagnostics.as_ref().map(|d| d.informative);
     let etag = format!(
-        "\"l{}-{}-{}\"",
+        "\"l{}-{}-{}-{}\"",
         entry.seq,
         task.version,
-        u8::from(up_to_date)
+        u8::from(up_to_date),
+        diag.tag()
     );
     Ok(with_etag(&etag, &headers, || {
-        // `{"up_to_date":…,` + the cached labels object without its opening brace.
+        // The answer's own fields + the cached labels object without its opening brace.
         let json = entry.json();
-        let mut out = Vec::with_capacity(json.len() + 24);
-        out.extend_from_slice(if up_to_date {
-            b"{\"up_to_date\":true,"
-        } else {
-            b"{\"up_to_date\":false,"
-        });
+        let head = serde_json::json!({
+            "up_to_date": up_to_date,
+            "informative": informative,
+            "diagnostics_status": diag.status,
+        })
+        .to_string();
+        let mut out = Vec::with_capacity(json.len() + head.len());
+        out.extend_from_slice(head.trim_end_matches('}').as_bytes());
+        out.push(b',');
         out.extend_from_slice(json.get(1..).unwrap_or(b"}"));
         out
     }))

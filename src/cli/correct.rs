@@ -1,10 +1,11 @@
 //! `urvc correct`, `urvc stats`, `urvc scaling`: the batch commands over a JSON Lines corpus,
 //! and the engine flags they share.
 
+use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::Result;
-use clap::{Args, ValueEnum};
+use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use urvc::correct::scaling::scaling_study;
@@ -42,7 +43,8 @@ pub struct StatsArgs {
     pub pretty: bool,
 }
 
-/// The scaling study: coverage and roughness over seeded random subsets of each size.
+/// The scaling study: coverage and roughness over seeded random subsets of each size (the
+/// rows as one JSON line on stdout, as a table on stderr).
 #[derive(Args)]
 pub struct ScalingArgs {
     #[command(flatten)]
@@ -56,18 +58,8 @@ pub struct ScalingArgs {
     /// Seed of the subset draws.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// What to print: a table, the JSON rows, or the table followed by one JSON line.
-    #[arg(long, value_enum, default_value_t = Format::Both)]
-    pub format: Format,
     #[command(flatten)]
     pub engine: EngineArgs,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-pub enum Format {
-    Table,
-    Json,
-    Both,
 }
 
 #[derive(Args)]
@@ -192,7 +184,17 @@ pub fn correct(a: CorrectArgs) -> Result<()> {
     let CorrectArgs { io, output, engine } = a;
     let params = engine.params()?;
     let episodes = load(&io.input, engine.vectors)?;
-    let res = run_correction(&episodes, &params, false, engine.threads(), engine.engine())?;
+    let res = run_correction(
+        &episodes,
+        &params,
+        false,
+        true,
+        engine.threads(),
+        engine.engine(),
+    )?;
+    // Labels of a corpus whose embeddings do not follow progress are worse than time: say so
+    // before anyone trains on them.
+    print_verdicts(&res);
     write_lines(&output, |w| {
         for l in res.labels_in_input_order(&episodes) {
             serde_json::to_writer(&mut *w, l)?;
@@ -217,18 +219,15 @@ pub fn stats(a: StatsArgs) -> Result<()> {
             return Err(BadInput(format!("no episode of task {t:?} in the input")).into());
         }
     }
-    let res = run_correction(&episodes, &params, true, engine.threads(), engine.engine())?;
-    for t in &res.tasks {
-        if let Some(d) = &t.stats.diagnostics {
-            eprintln!(
-                "task {:?}: informative: {} — {}",
-                t.task, d.informative, d.reason
-            );
-            for w in &d.warnings {
-                eprintln!("task {:?}: warning: {w}", t.task);
-            }
-        }
-    }
+    let res = run_correction(
+        &episodes,
+        &params,
+        true,
+        true,
+        engine.threads(),
+        engine.engine(),
+    )?;
+    print_verdicts(&res);
     let engine_name = engine.engine().name();
     write_lines(Path::new("-"), |w| {
         for t in &res.tasks {
@@ -254,7 +253,6 @@ pub fn scaling(a: ScalingArgs) -> Result<()> {
         sizes,
         repeats,
         seed,
-        format,
         engine,
     } = a;
     let params = engine.params()?;
@@ -285,8 +283,11 @@ pub fn scaling(a: ScalingArgs) -> Result<()> {
         ))
         .into());
     }
-    write_lines(Path::new("-"), |w| {
-        if matches!(format, Format::Table | Format::Both) {
+    // The table for people on stderr, the JSON for programs on stdout, as the other
+    // commands do.
+    {
+        let mut w = std::io::stderr().lock();
+        {
             writeln!(
                 w,
                 "{:<16} {:>6} {:>7} {:>22} {:>22} {:>22}",
@@ -313,18 +314,44 @@ pub fn scaling(a: ScalingArgs) -> Result<()> {
                 )?;
             }
         }
-        if matches!(format, Format::Json | Format::Both) {
-            serde_json::to_writer(&mut *w, &rows)?;
-            w.write_all(b"\n")?;
-        }
+    }
+    write_lines(Path::new("-"), |w| {
+        serde_json::to_writer(&mut *w, &rows)?;
+        w.write_all(b"\n")?;
         Ok(())
     })
+}
+
+/// Each task's verdict on stderr: whether the correction is informative and why, its
+/// warnings, and what to try when it is not.
+fn print_verdicts(res: &urvc::correct::CorpusResult) {
+    for t in &res.tasks {
+        let Some(d) = &t.stats.diagnostics else {
+            continue;
+        };
+        let verdict = if d.informative {
+            "informative"
+        } else {
+            "NOT informative"
+        };
+        eprintln!("urvc: task {:?}: {verdict}: {}", t.task, d.reason);
+        for w in &d.warnings {
+            eprintln!("urvc: task {:?}: warning: {w}", t.task);
+        }
+        if !d.informative {
+            eprintln!(
+                "urvc: task {:?}: its labels are no better than time; try better embeddings (another camera, a crop of the workspace, a larger encoder) before training on them",
+                t.task
+            );
+        }
+    }
 }
 
 fn run_correction(
     episodes: &[Episode],
     params: &Params,
     coverage_any: bool,
+    diagnostics: bool,
     threads: usize,
     engine: Engine,
 ) -> Result<urvc::correct::CorpusResult> {
@@ -342,7 +369,7 @@ fn run_correction(
     bar.set_message("correcting");
     let opts = RunOptions {
         coverage_any,
-        diagnostics: coverage_any,
+        diagnostics,
         corpus_version: 0,
         threads,
         keep_used: false,
