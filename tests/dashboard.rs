@@ -326,8 +326,9 @@ fn have(cmd: &str, arg: &str) -> bool {
         .is_ok_and(|o| o.status.success())
 }
 
-#[test]
-fn dashboard_in_headless_chromium_shows_the_stats_and_a_frames_matches() {
+/// The browser and its driver (tests/browser, playwright-core over Debian's Chromium); `None`
+/// only when they are missing and `URVC_SKIP_BROWSER=1` says to skip.
+fn browser() -> Option<(std::path::PathBuf, String)> {
     let browser_dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/browser");
     let chromium = std::env::var("URVC_CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
     let missing: Vec<&str> = [
@@ -342,22 +343,22 @@ fn dashboard_in_headless_chromium_shows_the_stats_and_a_frames_matches() {
     if !missing.is_empty() {
         if std::env::var("URVC_SKIP_BROWSER").as_deref() == Ok("1") {
             eprintln!("SKIPPED: the browser test needs {missing:?} (URVC_SKIP_BROWSER=1 is set)");
-            return;
+            return None;
         }
         panic!(
             "the browser test needs {missing:?}; .ci/run installs them (set URVC_SKIP_BROWSER=1 to skip locally)"
         );
     }
-    let tmp = tempdir();
-    let server = Server::start(tmp.path(), NO_DIAGNOSTICS, &[]);
-    let all = corpus(21);
-    seed(&server, &all);
-    let shot = tmp.path().join("dashboard.png");
+    Some((browser_dir, chromium))
+}
+
+/// Runs a driver script of tests/browser on `server`; what it printed, as JSON.
+fn drive(browser_dir: &Path, chromium: &str, script: &str, server: &Server, shot: &Path) -> Value {
     let out = Command::new("node")
-        .arg(browser_dir.join("dashboard.mjs"))
+        .arg(browser_dir.join(script))
         .arg(&server.base)
-        .arg(&shot)
-        .env("URVC_CHROMIUM", &chromium)
+        .arg(shot)
+        .env("URVC_CHROMIUM", chromium)
         .output()
         .expect("run node");
     assert!(
@@ -366,12 +367,134 @@ fn dashboard_in_headless_chromium_shows_the_stats_and_a_frames_matches() {
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
-    let page: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
         panic!(
             "browser output is not JSON ({e}): {}",
             String::from_utf8_lossy(&out.stdout)
         )
+    })
+}
+
+/// `serve --demo` seeds a task whose embeddings follow progress and one where a shared scene
+/// dominates: the page opens on both verdicts, in words, with what to try for the one that is
+/// not informative; it opens the episode time was corrected most on; its axes of versions
+/// and frames tick on whole numbers.
+#[test]
+fn the_demo_page_shows_both_verdicts_first() {
+    let Some((browser_dir, chromium)) = browser() else {
+        return;
+    };
+    let tmp = tempdir();
+    let server = Server::start(tmp.path(), &[], &["--demo"]);
+    let t0 = std::time::Instant::now();
+    let verdicts = loop {
+        let (_, all) = server.get("/v1/stats");
+        let tasks = all["tasks"].as_array().cloned().unwrap_or_default();
+        if server.get("/healthz").1["episodes"] == 48
+            && tasks.len() == 2
+            && tasks.iter().all(|t| t["diagnostics_status"] == "current")
+        {
+            break tasks;
+        }
+        assert!(
+            t0.elapsed().as_secs() < 120,
+            "the demo did not settle: {all}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    };
+    let page = drive(
+        &browser_dir,
+        &chromium,
+        "verdicts.mjs",
+        &server,
+        &tmp.path().join("verdicts.png"),
+    );
+    assert_eq!(
+        page["pageErrors"],
+        Value::Array(vec![]),
+        "script errors on the page"
+    );
+    assert_eq!(page["firstSection"], "verdicts", "the verdicts come first");
+    let banners = page["banners"].as_array().expect("banners");
+    assert_eq!(banners.len(), 2, "{banners:?}");
+    let mut seen = Vec::new();
+    for t in &verdicts {
+        let task = t["task"].as_str().expect("task");
+        let d = &t["diagnostics"];
+        let informative = d["informative"].as_bool().expect("verdict");
+        let b = banners
+            .iter()
+            .find(|b| b["task"] == task)
+            .unwrap_or_else(|| panic!("no banner for {task}: {banners:?}"));
+        let word = if informative {
+            "informative"
+        } else {
+            "not informative"
+        };
+        assert_eq!(b["word"], word, "{task}");
+        assert_eq!(b["reason"], d["reason"], "{task}: the reason in words");
+        let tips = b["tips"].as_array().expect("tips");
+        assert_eq!(
+            tips.is_empty(),
+            informative,
+            "{task}: what to try, when not: {tips:?}"
+        );
+        if !informative {
+            assert!(tips
+                .iter()
+                .any(|x| x.as_str().is_some_and(|x| x.contains("camera"))));
+        }
+        seen.push((task.to_string(), informative));
+    }
+    seen.sort();
+    assert_eq!(
+        seen,
+        [
+            ("demo_fold".to_string(), true),
+            ("demo_shared_scene".to_string(), false)
+        ]
+    );
+    // The episode open without a click: the task's largest mean |ĝ − g|.
+    let task = page["task"].as_str().expect("task");
+    let (_, eps) = server.get(&format!("/v1/ui/episodes?task={task}"));
+    let rows = eps["episodes"].as_array().expect("rows");
+    let most = rows.iter().fold(&rows[0], |a, b| {
+        if b["mean_abs_correction"].as_f64() > a["mean_abs_correction"].as_f64() {
+            b
+        } else {
+            a
+        }
     });
+    assert_eq!(page["openedEpisode"], most["episode_id"]);
+    // Whole-number ticks: no blank label (a fractional split would be one), at least two.
+    let all_ticks = page["versionTicks"]
+        .as_array()
+        .expect("ticks")
+        .iter()
+        .chain(std::iter::once(&page["frameTicks"]));
+    for ticks in all_ticks {
+        let ticks: Vec<&str> = ticks
+            .as_array()
+            .expect("ticks")
+            .iter()
+            .filter_map(Value::as_str)
+            .collect();
+        assert!(ticks.len() >= 2, "{ticks:?}");
+        assert!(ticks.iter().all(|t| t.parse::<i64>().is_ok()), "{ticks:?}");
+    }
+}
+
+#[test]
+fn dashboard_in_headless_chromium_shows_the_stats_and_a_frames_matches() {
+    let Some((browser_dir, chromium)) = browser() else {
+        return;
+    };
+    let tmp = tempdir();
+    let server = Server::start(tmp.path(), NO_DIAGNOSTICS, &[]);
+    let all = corpus(21);
+    seed(&server, &all);
+    let shot = tmp.path().join("dashboard.png");
+    let page = drive(&browser_dir, &chromium, "dashboard.mjs", &server, &shot);
     assert_eq!(
         page["pageErrors"],
         Value::Array(vec![]),

@@ -692,10 +692,10 @@ fn demo_seeds_a_corpus_through_the_http_ingest_path() {
     let tmp = tempdir();
     let server = Server::start(tmp.path(), &[], &["--demo"]);
     let t0 = std::time::Instant::now();
-    while server.get("/healthz").1["episodes"] != 24 {
+    while server.get("/healthz").1["episodes"] != 48 {
         assert!(
             t0.elapsed() < Duration::from_secs(60),
-            "the demo did not seed 24 episodes: {}",
+            "the demo did not seed 48 episodes: {}",
             server.log()
         );
         std::thread::sleep(Duration::from_millis(50));
@@ -706,9 +706,26 @@ fn demo_seeds_a_corpus_through_the_http_ingest_path() {
         l.num_matches.iter().any(|&n| n > 0),
         "demo episodes match each other"
     );
-    let (s, v) = server.get("/v1/stats?task=demo_fold");
-    assert_eq!(s, 200);
-    assert_eq!(v["episodes"], 24);
+    // Two verdicts side by side: embeddings that follow progress, and a shared scene.
+    for (task, informative) in [("demo_fold", true), ("demo_shared_scene", false)] {
+        let t0 = std::time::Instant::now();
+        let v = loop {
+            let (s, v) = server.get(&format!("/v1/stats?task={task}"));
+            assert_eq!(s, 200, "{v}");
+            if v["diagnostics_status"] == "current" {
+                break v;
+            }
+            assert!(t0.elapsed() < Duration::from_secs(120), "{task}: {v}");
+            std::thread::sleep(Duration::from_millis(100));
+        };
+        assert_eq!(v["episodes"], 24);
+        assert_eq!(
+            v["diagnostics"]["informative"],
+            serde_json::Value::Bool(informative),
+            "{task}: {}",
+            v["diagnostics"]
+        );
+    }
     let (s, _) = server.get("/");
     assert_eq!(s, 200, "the dashboard page");
 }

@@ -271,6 +271,9 @@ pub async fn serve(
 /// no-op.
 async fn seed_demo(addr: SocketAddr, token: Option<String>) -> Result<(), ServeError> {
     use crate::synth::{generate, SynthConfig};
+    // Two tasks side by side: one whose embeddings follow progress (the correction is
+    // informative), one whose frames all look alike because a shared scene dominates them
+    // (`synth --shared`; it is not), so the dashboard shows both verdicts.
     let cfg = SynthConfig {
         episodes: 24,
         frames: 80,
@@ -279,7 +282,15 @@ async fn seed_demo(addr: SocketAddr, token: Option<String>) -> Result<(), ServeE
         task: "demo_fold".into(),
         ..SynthConfig::default()
     };
-    let records = generate(&cfg);
+    let shared = SynthConfig {
+        seed: 8,
+        task: "demo_shared_scene".into(),
+        progress_weight: 0.0,
+        shared: 3.0,
+        ..cfg.clone()
+    };
+    let mut records = generate(&cfg);
+    records.extend(generate(&shared));
     let mut client = client::Client::connect(addr, token)
         .await
         .map_err(|e| ServeError::Demo(e.to_string()))?;
@@ -311,14 +322,15 @@ async fn seed_demo(addr: SocketAddr, token: Option<String>) -> Result<(), ServeE
     }
     let first = records.first().map_or("", |r| r.episode_id.as_str());
     println!(
-        "\nurvc demo: {} synthetic episodes of task {:?} ingested through POST /v1/episodes (corpus version {version}).\n\
+        "\nurvc demo: {} synthetic episodes of tasks {:?} (embeddings that follow progress) and {:?} (a shared scene dominates every frame) ingested through POST /v1/episodes (corpus version {version}).\n\
          Look at them:\n  \
          curl http://{addr}/v1/stats?task={}\n  \
          curl http://{addr}/v1/episodes\n  \
          curl http://{addr}/v1/episodes/{first}/labels\n  \
-         open http://{addr}/ for the dashboard\n",
+         open http://{addr}/ for the dashboard: the first is informative, the second is not\n",
         records.len(),
         cfg.task,
+        shared.task,
         cfg.task
     );
     Ok(())

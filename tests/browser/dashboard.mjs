@@ -77,6 +77,8 @@ try {
   await page.click(`#episodes tbody tr[data-episode="${first}"]`);
   await page.waitForSelector(`#ep-plot[data-episode="${first}"] .u-over`);
   const over = await page.$("#ep-plot .u-over");
+  // The verdict banners above may push the plot below the fold: a click must see it.
+  await over.scrollIntoViewIfNeeded();
   const box = await over.boundingBox();
   await page.mouse.move(box.x + box.width * 0.45, box.y + box.height / 2);
   await page.mouse.click(box.x + box.width * 0.45, box.y + box.height / 2);
