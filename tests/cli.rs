@@ -302,3 +302,111 @@ fn synth_is_deterministic_and_its_knobs_act() {
         "slips and stalls make time a worse proxy: {b} vs {g}"
     );
 }
+
+/// What Python's own XML parser finds in an SVG file: every `<text>` (whitespace trimmed)
+/// and the number of drawn lines (`<polyline>`), or the parse error.
+fn svg_contents(path: &Path) -> (Vec<String>, usize) {
+    let script = r#"
+import json, sys, xml.etree.ElementTree as ET
+root = ET.parse(sys.argv[1]).getroot()
+ns = "{http://www.w3.org/2000/svg}"
+assert root.tag == ns + "svg", root.tag
+texts = [" ".join(t.itertext()).strip() for t in root.iter(ns + "text")]
+print(json.dumps([texts, len(list(root.iter(ns + "polyline")))]))
+"#;
+    let out = Command::new("python3")
+        .args(["-c", script])
+        .arg(path)
+        .output()
+        .expect("python3");
+    assert!(
+        out.status.success(),
+        "{} is not valid SVG: {}",
+        path.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("json")
+}
+
+/// `scaling --plot` draws coverage and roughness per task with their spread, and `stats
+/// --plot DIR` one file per task with the similarity distribution against ρ and the
+/// matched-g spread against the uniform band, their figures the stats' own.
+#[test]
+fn plots_are_valid_svg_with_the_expected_series() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = synth(dir.path(), "a.jsonl", &["--task", "fold"]);
+    let b = synth(dir.path(), "b.jsonl", &["--task", "pour", "--shared", "1"]);
+    let both = dir.path().join("both.jsonl");
+    // The helper's seed is fixed: the second task's ids get a prefix of their own.
+    let text = std::fs::read_to_string(&a).unwrap()
+        + &std::fs::read_to_string(&b)
+            .unwrap()
+            .replace("\"synth-3-", "\"pour-");
+    std::fs::write(&both, text).unwrap();
+    let input = both.to_str().unwrap();
+
+    let svg = dir.path().join("scaling.svg");
+    ok(&urvc(
+        &[
+            "scaling",
+            "-i",
+            input,
+            "--sizes",
+            "2,4,8",
+            "--repeats",
+            "2",
+            "--plot",
+            svg.to_str().unwrap(),
+        ],
+        None,
+    ));
+    let (texts, lines) = svg_contents(&svg);
+    for task in ["fold", "pour"] {
+        for series in ["coverage", "roughness"] {
+            let label = format!("{task} ({series}, mean ± std)");
+            assert!(texts.contains(&label), "{label:?} not in {texts:?}");
+        }
+    }
+    // A line per task and panel, and an error bar per point (3 sizes × 2 tasks × 2 panels).
+    assert!(lines >= 2 * 2 + 12, "{lines} lines");
+    let bad = urvc(&["scaling", "-i", input, "--plot", "out.png"], None);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("*.svg"));
+
+    let plots = dir.path().join("plots");
+    let stats = ok(&urvc(
+        &["stats", "-i", input, "--plot", plots.to_str().unwrap()],
+        None,
+    ));
+    for line in stats.lines() {
+        let s: serde_json::Value = serde_json::from_str(line).unwrap();
+        let task = s["task"].as_str().unwrap();
+        let d = &s["diagnostics"];
+        let (texts, _) = svg_contents(&plots.join(format!("{task}.svg")));
+        let has = |want: &str| texts.iter().any(|t| t == want);
+        let rho = d["rho_effective"].as_f64().unwrap();
+        let share = 100.0 * d["share_reaching_rho"].as_f64().unwrap();
+        let want_rho = format!("ρ = {rho:.3}: {share:.0}% of pairs reach it");
+        assert!(has(&want_rho), "{want_rho:?} not in {texts:?}");
+        let sp = &d["specificity"];
+        for want in [
+            format!(
+                "matched frames: {:.4}",
+                sp["matched_spread"].as_f64().unwrap()
+            ),
+            format!(
+                "uniform in the band: {:.4}",
+                sp["uniform_spread"].as_f64().unwrap()
+            ),
+            format!(
+                "matched-g spread: ratio {:.2} (informative below 0.6)",
+                sp["ratio"].as_f64().unwrap()
+            ),
+        ] {
+            assert!(has(&want), "{want:?} not in {texts:?}");
+        }
+        let count = d["episode_best_similarity"]["count"].as_u64().unwrap();
+        let want = format!("best per (frame, other episode) (p05 … p95, {count} values)");
+        assert!(has(&want), "{want:?} not in {texts:?}");
+    }
+}

@@ -41,6 +41,10 @@ pub struct StatsArgs {
     /// Indent the JSON.
     #[arg(long)]
     pub pretty: bool,
+    /// Draw, per task, the two pictures behind the verdict into DIR/<task>.svg: the
+    /// similarity distribution against ρ and the matched-g spread against the uniform band.
+    #[arg(long, value_name = "DIR")]
+    pub plot: Option<PathBuf>,
 }
 
 /// The scaling study: coverage and roughness over seeded random subsets of each size (the
@@ -58,6 +62,10 @@ pub struct ScalingArgs {
     /// Seed of the subset draws.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Draw the study into this SVG file: coverage and roughness against corpus size, mean
+    /// ± std per task (the paper's Fig. 3).
+    #[arg(long, value_name = "FILE.svg")]
+    pub plot: Option<PathBuf>,
     #[command(flatten)]
     pub engine: EngineArgs,
 }
@@ -210,7 +218,12 @@ pub fn stats(a: StatsArgs) -> Result<()> {
         engine,
         task,
         pretty,
+        plot,
     } = a;
+    if let Some(dir) = &plot {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| BadInput(format!("--plot {}: cannot create it: {e}", dir.display())))?;
+    }
     let params = engine.params()?;
     let mut episodes = load(&io.input, engine.vectors)?;
     if let Some(t) = &task {
@@ -228,6 +241,19 @@ pub fn stats(a: StatsArgs) -> Result<()> {
         engine.engine(),
     )?;
     print_verdicts(&res);
+    if let Some(dir) = &plot {
+        for t in &res.tasks {
+            if let Some(d) = &t.stats.diagnostics {
+                let path = dir.join(format!("{}.svg", super::plot::file_stem(&t.task)));
+                super::plot::verdict(&path, &t.task, d)?;
+                eprintln!(
+                    "urvc: task {:?}: drew its verdict's pictures into {}",
+                    t.task,
+                    path.display()
+                );
+            }
+        }
+    }
     let engine_name = engine.engine().name();
     write_lines(Path::new("-"), |w| {
         for t in &res.tasks {
@@ -253,8 +279,12 @@ pub fn scaling(a: ScalingArgs) -> Result<()> {
         sizes,
         repeats,
         seed,
+        plot,
         engine,
     } = a;
+    if let Some(p) = &plot {
+        check_svg_path(p)?;
+    }
     let params = engine.params()?;
     let episodes = load(&io.input, engine.vectors)?;
     let mut tasks: Vec<&str> = Vec::new();
@@ -315,11 +345,27 @@ pub fn scaling(a: ScalingArgs) -> Result<()> {
             }
         }
     }
+    if let Some(p) = &plot {
+        super::plot::scaling(p, &rows)?;
+        eprintln!("urvc: drew the study into {}", p.display());
+    }
     write_lines(Path::new("-"), |w| {
         serde_json::to_writer(&mut *w, &rows)?;
         w.write_all(b"\n")?;
         Ok(())
     })
+}
+
+/// Refuses a plot path that is not `.svg` before any work is done.
+fn check_svg_path(p: &Path) -> Result<()> {
+    if p.extension().and_then(|e| e.to_str()) != Some("svg") {
+        return Err(BadInput(format!(
+            "--plot {}: urvc draws SVG; name the file *.svg",
+            p.display()
+        ))
+        .into());
+    }
+    Ok(())
 }
 
 /// Each task's verdict on stderr: whether the correction is informative and why, its

@@ -9,6 +9,7 @@ mod encoder;
 pub mod export;
 pub mod import;
 mod io;
+mod plot;
 pub mod serve;
 pub mod synth;
 
