@@ -10,26 +10,25 @@ use std::net::TcpStream;
 use std::time::Duration;
 
 use serde_json::{json, Value};
-use service_support::{small_corpus, tempdir, Server, BIN};
+use service_support::{body_of, small_corpus, status_of, tempdir, Server, BIN};
 
 /// What must not move when a request is refused: the version, the ids, one episode's labels
-/// and both tasks' stats (without the diagnostics, which a background task fills in), as
+/// and both tasks' stats (without the verdict fields, which a background task fills in), as
 /// one string so that a failure prints it once.
 fn state(server: &Server) -> String {
-    let labels = server.get("/v1/episodes/synth-3-00003/labels").1;
-    let stats = |task: &str| {
-        let mut v = server.get(&format!("/v1/stats?task={task}")).1;
+    let settled = |path: &str| {
+        let mut v = server.get(path).1;
         if let Some(o) = v.as_object_mut() {
-            o.retain(|k, _| !k.starts_with("diagnostics"));
+            o.retain(|k, _| !k.starts_with("diagnostics") && k != "informative");
         }
         v
     };
     json!([
         server.version(),
         server.list(),
-        labels,
-        stats("fold"),
-        stats("pour")
+        settled("/v1/episodes/synth-3-00003/labels"),
+        settled("/v1/stats?task=fold"),
+        settled("/v1/stats?task=pour")
     ])
     .to_string()
 }
@@ -67,16 +66,7 @@ fn raw(server: &Server, request: &str, body: &[u8]) -> (u16, String) {
     let mut out = Vec::new();
     let _ = s.read_to_end(&mut out);
     let text = String::from_utf8_lossy(&out).into_owned();
-    let status = text
-        .strip_prefix("HTTP/1.1 ")
-        .and_then(|r| r.get(..3))
-        .and_then(|c| c.parse().ok())
-        .unwrap_or(0);
-    let body = text
-        .split_once("\r\n\r\n")
-        .map_or("", |(_, b)| b)
-        .to_string();
-    (status, body)
+    (status_of(&text), body_of(&text).to_string())
 }
 
 fn started() -> (tempfile::TempDir, Server) {
@@ -465,6 +455,15 @@ fn a_normalised_retry_is_unchanged_and_a_different_episode_conflicts() {
 fn if_none_match_compares_weakly_over_lists() {
     let (_dir, server) = started();
     let path = "/v1/episodes/synth-3-00003/labels";
+    // The labels' ETag covers their task's verdict: wait until the background one is in.
+    let t0 = std::time::Instant::now();
+    while server.get(path).1["diagnostics_status"] != "current" {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "diagnostics never came"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let r = service_support::agent()
         .get(&server.url(path))
         .call()

@@ -11,7 +11,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
-use service_support::{agent, small_corpus, tempdir, Server, BIN};
+use service_support::{agent, body_of, small_corpus, status_of, tempdir, Server, BIN};
 
 /// `host:port` of a server.
 fn addr(server: &Server) -> String {
@@ -47,21 +47,6 @@ fn read_all(s: &mut TcpStream) -> String {
         }
     }
     String::from_utf8_lossy(&out).into_owned()
-}
-
-/// The status of a raw HTTP/1.1 answer (0 when there is none).
-fn status_of(answer: &str) -> u16 {
-    answer
-        .strip_prefix("HTTP/1.1 ")
-        .and_then(|r| r.get(..3))
-        .and_then(|c| c.parse().ok())
-        .unwrap_or(0)
-}
-
-/// The JSON body of a raw answer (without chunked encoding: the service sends lengths).
-fn body_of(answer: &str) -> Value {
-    let body = answer.split_once("\r\n\r\n").map_or("", |(_, b)| b);
-    serde_json::from_str(body).unwrap_or(Value::String(body.to_string()))
 }
 
 /// What the corpus holds: ids in ingest order and the version.

@@ -11,8 +11,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use serde_json::Value;
-use service_support::{small_corpus, tempdir, Server};
+use service_support::{body_of, small_corpus, status_of, tempdir, Server};
 
 /// Longest any read here waits for the server: far past every limit the tests set.
 const PATIENCE: Duration = Duration::from_secs(30);
@@ -70,19 +69,6 @@ fn read_answer(s: &mut TcpStream) -> String {
         assert!(n > 0, "closed mid-answer: {text}");
         out.extend_from_slice(&buf[..n]);
     }
-}
-
-fn status_of(answer: &str) -> u16 {
-    answer
-        .strip_prefix("HTTP/1.1 ")
-        .and_then(|r| r.get(..3))
-        .and_then(|c| c.parse().ok())
-        .unwrap_or(0)
-}
-
-fn body_of(answer: &str) -> Value {
-    let body = answer.split_once("\r\n\r\n").map_or("", |(_, b)| b);
-    serde_json::from_str(body).unwrap_or(Value::String(body.to_string()))
 }
 
 /// Asserts `answer` is a 408 `request_timeout` whose message contains each of `names`.

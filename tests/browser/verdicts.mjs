@@ -2,26 +2,11 @@
 // tasks have their verdicts, and prints as JSON what the top of the page says: each task's
 // banner, the episode the page opened by itself, and the ticks of the version and frame axes.
 // Usage: node verdicts.mjs BASE_URL SCREENSHOT.png
-import { mkdtempSync, rmSync } from "node:fs";
-import { tmpdir } from "node:os";
-import { join } from "node:path";
-import { chromium } from "playwright-core";
+import { args, withBrowser } from "./chromium.mjs";
 
-const [base, screenshot] = process.argv.slice(2);
-if (!base || !screenshot) {
-  console.error("usage: node verdicts.mjs BASE_URL SCREENSHOT.png");
-  process.exit(2);
-}
-const profile = mkdtempSync(join(tmpdir(), "urvc-chromium-"));
-const ctx = await chromium.launchPersistentContext(profile, {
-  executablePath: process.env.URVC_CHROMIUM || "/usr/bin/chromium",
-  headless: true,
-  viewport: { width: 1400, height: 1300 },
-  args: ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync"],
-});
+const { base, screenshot } = args("verdicts.mjs");
 const out = { pageErrors: [] };
-try {
+await withBrowser(async ctx => {
   const page = ctx.pages()[0] ?? await ctx.newPage();
   page.setDefaultTimeout(30000);
   page.on("pageerror", e => out.pageErrors.push(String(e)));
@@ -39,8 +24,5 @@ try {
   out.versionTicks = await page.$$eval("#history .uplot[data-xticks]", us => us.map(u => JSON.parse(u.dataset.xticks)));
   out.frameTicks = await page.$eval("#ep-plot .uplot", u => JSON.parse(u.dataset.xticks || "[]"));
   await page.screenshot({ path: screenshot, fullPage: true });
-} finally {
-  await ctx.close();
-  rmSync(profile, { recursive: true, force: true });
-}
+});
 console.log(JSON.stringify(out));

@@ -440,3 +440,19 @@ pub fn wait_diagnostics_current(server: &Server, task: &str) {
         std::thread::sleep(Duration::from_millis(30));
     }
 }
+
+/// The status of a raw HTTP/1.1 answer (0 when there is none).
+pub fn status_of(answer: &str) -> u16 {
+    answer
+        .strip_prefix("HTTP/1.1 ")
+        .and_then(|r| r.get(..3))
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0)
+}
+
+/// The JSON body of a raw answer (without chunked encoding: the service sends lengths), or
+/// its text as a JSON string.
+pub fn body_of(answer: &str) -> Value {
+    let body = answer.split_once("\r\n\r\n").map_or("", |(_, b)| b);
+    serde_json::from_str(body).unwrap_or(Value::String(body.to_string()))
+}
