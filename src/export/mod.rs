@@ -487,6 +487,62 @@ mod tests {
         }
     }
 
+    /// A store written before ingest enforced the ranges may hold an episode whose length
+    /// wrapped to 0, or one past 2^24 frames: every format refuses it, naming it, rather
+    /// than write a wrong or negative index.
+    #[test]
+    fn every_format_refuses_an_out_of_range_episode_naming_it() {
+        for (n, words) in [
+            (0, "num_frames 0"),
+            (MAX_NUM_FRAMES + 1, "outside 1 … 2^24"),
+        ] {
+            let c = corpus(vec![episode("ok", 10, None), episode("wrapped", n, None)]);
+            for format in [Format::Jsonl, Format::Lerobot, Format::Openpi] {
+                let e = render(&c, format, None).expect_err("refused");
+                let msg = e.to_string();
+                assert!(msg.contains("\"wrapped\"") && msg.contains(words), "{msg}");
+            }
+        }
+        // A frame index at or past the recording's length.
+        let mut past = episode("past", 5, None);
+        past.labels.frame_index = [5].into();
+        let e = render(&corpus(vec![past]), Format::Lerobot, None).expect_err("refused");
+        assert!(
+            e.to_string()
+                .contains("frame_index 5 is not below its num_frames 5"),
+            "{e}"
+        );
+    }
+
+    /// Dataset indices that would run past 2^53 − 1 (the meta's, a map's, or the running sum
+    /// of lengths) are refused naming the episode; the last index that fits is written.
+    #[test]
+    fn dataset_indices_past_2_53_are_refused_naming_the_episode() {
+        let top = MAX_DATASET_INDEX + 1;
+        let fits = episode(
+            "fits",
+            10,
+            Some(serde_json::json!({"dataset_from_index": top - 10})),
+        );
+        let p = lerobot_places(&corpus(vec![fits]), None).expect("the last 10 indices fit");
+        assert_eq!(p["fits"].from_index, top - 10);
+        let over = episode(
+            "over",
+            10,
+            Some(serde_json::json!({"dataset_from_index": top - 9})),
+        );
+        let e = lerobot_places(&corpus(vec![over]), None).expect_err("past 2^53");
+        assert!(e.to_string().contains("\"over\""), "{e}");
+        let map =
+            EpisodeMap::parse(&format!(r#"{{"a": {{"episode_index": {top}}}}}"#)).expect("map");
+        let e =
+            lerobot_places(&corpus(vec![episode("a", 3, None)]), Some(&map)).expect_err("index");
+        assert!(
+            e.to_string().contains("episode_index") && e.to_string().contains("\"a\""),
+            "{e}"
+        );
+    }
+
     #[test]
     fn episode_indices_come_from_the_map_then_meta_then_ingest_order() {
         let c = corpus(vec![
