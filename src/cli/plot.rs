@@ -7,6 +7,7 @@
 use std::path::Path;
 
 use anyhow::{anyhow, Result};
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
 use urvc::correct::diagnostics::{Diagnostics, Quantiles};
@@ -20,6 +21,23 @@ const PALETTE: [RGBColor; 6] = [
     RGBColor(211, 84, 0),
     RGBColor(52, 73, 94),
 ];
+
+/// Every panel here: f64 against f64, drawn as SVG.
+type Chart<'a, 'b> = ChartContext<'a, SVGBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// The legend of a panel's named series, boxed, at `position`.
+fn legend<'a, 'b: 'a>(
+    chart: &mut Chart<'a, 'b>,
+    position: SeriesLabelPosition,
+) -> Result<(), String> {
+    chart
+        .configure_series_labels()
+        .position(position)
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()
+        .map_err(|e| e.to_string())
+}
 
 fn plot_error(path: &Path, e: impl std::fmt::Display) -> anyhow::Error {
     anyhow!("cannot draw {}: {e}", path.display())
@@ -83,13 +101,7 @@ fn scaling_panel(
             )
             .map_err(|e| e.to_string())?;
     }
-    chart
-        .configure_series_labels()
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.8))
-        .draw()
-        .map_err(|e| e.to_string())?;
-    Ok(())
+    legend(&mut chart, SeriesLabelPosition::MiddleRight)
 }
 
 /// `urvc scaling --plot FILE.svg`: coverage and roughness against corpus size, per task.
@@ -235,14 +247,7 @@ fn similarity_panel(
             100.0 * d.share_reaching_rho
         ))
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], RED));
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperLeft)
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.8))
-        .draw()
-        .map_err(|e| e.to_string())?;
-    Ok(())
+    legend(&mut chart, SeriesLabelPosition::UpperLeft)
 }
 
 /// How far in time a frame's matches sit (mean |g_match − g|) against random in-band frames
@@ -297,11 +302,5 @@ fn spread_panel(
         .map_err(|e| e.to_string())?
         .label(format!("0.6 × uniform = {line:.4}"))
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], RED));
-    chart
-        .configure_series_labels()
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.8))
-        .draw()
-        .map_err(|e| e.to_string())?;
-    Ok(())
+    legend(&mut chart, SeriesLabelPosition::MiddleRight)
 }
