@@ -373,6 +373,17 @@ fn plots_are_valid_svg_with_the_expected_series() {
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("*.svg"));
 
+    // A directory that cannot be made (a file is in the way): refused, naming it.
+    let blocked = dir.path().join("blocked");
+    std::fs::write(&blocked, b"").unwrap();
+    let bad = urvc(
+        &["stats", "-i", input, "--plot", blocked.to_str().unwrap()],
+        None,
+    );
+    assert_eq!(bad.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("--plot") && err.contains("blocked"), "{err}");
+
     let plots = dir.path().join("plots");
     let stats = ok(&urvc(
         &["stats", "-i", input, "--plot", plots.to_str().unwrap()],

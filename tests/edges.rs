@@ -172,6 +172,23 @@ fn integers_past_their_ranges_are_refused_naming_the_field() {
         assert_eq!(v["error"]["field"], *field, "{id}: {v}");
         assert_eq!(v["error"]["episode_id"], *id, "{id}: {v}");
     }
+    // An embedding longer than 65,536 values (nested rows carry no `dim`).
+    let mut wide = base("too-wide");
+    wide["task"] = json!("wide");
+    wide["embeddings"] = json!([vec![0.5f32; 65_537]]);
+    let (s, v) = post(&server, &wide);
+    assert_eq!(
+        (s, v["error"]["code"].as_str()),
+        (422, Some("bad_embedding")),
+        "{v}"
+    );
+    assert_eq!(v["error"]["field"], "embeddings");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .is_some_and(|m| m.contains("65536")),
+        "{v}"
+    );
     assert_eq!(
         state(&server),
         before,
