@@ -75,7 +75,7 @@ pub fn spread(n: usize, count: usize) -> Vec<usize> {
 }
 
 /// Audits one published task: the exact labels of `sample` of its episodes (evenly spaced in
-/// ingest order) against the served ones, with `params` (the service's) on `threads` threads.
+/// ingest order) against the served ones, with `params` (those the task was labelled with) on `threads` threads.
 pub fn audit_task(
     task: &TaskSnapshot,
     params: &Params,
@@ -200,7 +200,9 @@ pub fn audit_data_dir(
     let snap = handle.latest();
     let out = match task {
         Some(t) => match snap.tasks.get(t) {
-            Some(ts) => audit_task(ts, &opts.params, sample, opts.threads).map(|a| vec![a]),
+            Some(ts) => {
+                audit_task(ts, &ts.stats.task.params, sample, opts.threads).map(|a| vec![a])
+            }
             None => Err(AuditError::NoTask {
                 task: t.to_string(),
                 known: snap.tasks.keys().cloned().collect::<Vec<_>>().join(", "),
@@ -209,7 +211,8 @@ pub fn audit_data_dir(
         None => snap
             .tasks
             .values()
-            .map(|t| audit_task(t, &opts.params, sample, opts.threads))
+            // Each task with the parameters it was labelled with (its cap once switched).
+            .map(|t| audit_task(t, &t.stats.task.params, sample, opts.threads))
             .collect(),
     };
     drop(snap);

@@ -196,7 +196,7 @@ impl Default for EngineConfig {
     fn default() -> Self {
         let p = Params::default();
         EngineConfig {
-            kind: crate::index::EngineKind::Exact,
+            kind: crate::index::EngineKind::Auto,
             auto_switch_frames: DEFAULT_AUTO_SWITCH_FRAMES,
             index: crate::index::IndexParams::default(),
             checkpoint_every: DEFAULT_CHECKPOINT_EVERY,
@@ -233,8 +233,9 @@ pub const DEFAULT_CHECKPOINT_EVERY: u64 = 1000;
 pub const DEFAULT_AUTO_SWITCH_FRAMES: usize = 100_000;
 
 impl EngineConfig {
-    /// The correction parameters these keys give. The hnsw engine (and `auto`, which ends
-    /// as hnsw) needs a cap: without one, m = [`crate::index::DEFAULT_HNSW_TOP_M`].
+    /// The correction parameters these keys give. The hnsw engine caps every task: without
+    /// a cap given, m = [`crate::index::DEFAULT_HNSW_TOP_M`]. `auto` keeps the cap as given
+    /// until a task switches ([`crate::index::Engine::task_params`]).
     pub fn params(&self) -> Params {
         let top_m = match (self.kind.needs_cap(), self.top_m) {
             (true, None) => Some(crate::index::DEFAULT_HNSW_TOP_M),
@@ -891,10 +892,19 @@ mod tests {
     }
 
     #[test]
-    fn hnsw_and_auto_get_the_default_cap() {
+    fn hnsw_gets_the_default_cap_and_auto_only_once_switched() {
         let mut e = EngineConfig::default();
+        assert_eq!(e.kind, crate::index::EngineKind::Auto);
         assert_eq!(e.params().top_m, None);
-        e.kind = crate::index::EngineKind::Auto;
+        let engine = e.engine();
+        assert_eq!(engine.task_params(&e.params(), false).top_m, None);
+        assert_eq!(
+            engine.task_params(&e.params(), true).top_m,
+            Some(crate::index::DEFAULT_HNSW_TOP_M)
+        );
+        e.kind = crate::index::EngineKind::Exact;
+        assert_eq!(e.engine().task_params(&e.params(), true).top_m, None);
+        e.kind = crate::index::EngineKind::Hnsw;
         assert_eq!(e.params().top_m, Some(crate::index::DEFAULT_HNSW_TOP_M));
         e.top_m = Some(5);
         assert_eq!(e.params().top_m, Some(5));

@@ -275,7 +275,7 @@ fn episode_summaries_equal_the_labels_and_polls_get_304_until_a_change() {
     let (s, v) = server.get("/v1/ui/overview");
     assert_eq!(s, 200, "{v}");
     assert_eq!(v["episodes"], 12);
-    assert_eq!(v["engine"], "exact");
+    assert_eq!(v["engine"], "auto", "the default engine");
     assert_eq!(v["queue_depth"], 0);
     // Every episode was POSTed within the last minute.
     assert_eq!(v["ingest_per_min_1m"], 12.0);
@@ -444,6 +444,21 @@ fn the_demo_page_shows_both_verdicts_first() {
                 .iter()
                 .any(|x| x.as_str().is_some_and(|x| x.contains("camera"))));
         }
+        // The default engine, `auto`, says where the task switches to the graphs.
+        let frames = t["frames"].as_u64().expect("frames");
+        let switch = t["switch_frames"]
+            .as_u64()
+            .expect("switch_frames under auto");
+        assert_eq!(t["engine"], "exact", "{task}: the demo is below the switch");
+        assert_eq!(
+            b["engine"],
+            format!(
+                "matched exactly; switches to hnsw at {} frames ({} now)",
+                thousands(switch),
+                thousands(frames)
+            ),
+            "{task}"
+        );
         seen.push((task.to_string(), informative));
     }
     seen.sort();
@@ -514,7 +529,7 @@ fn dashboard_in_headless_chromium_shows_the_stats_and_a_frames_matches() {
         page["glance"]["version"],
         health["corpus_version"].to_string()
     );
-    assert_eq!(page["glance"]["engine"], "exact");
+    assert_eq!(page["glance"]["engine"], "auto");
     assert_eq!(page["glance"]["queue"], "0");
     assert_eq!(page["tasks"], serde_json::json!(["fold", "pour"]));
 
@@ -664,4 +679,17 @@ fn dashboard_in_headless_chromium_shows_the_stats_and_a_frames_matches() {
         std::fs::create_dir_all(&docs).expect("docs");
         std::fs::write(docs.join("dashboard.png"), png).expect("write docs/dashboard.png");
     }
+}
+
+/// `n` with commas between thousands, as the page writes counts.
+fn thousands(n: u64) -> String {
+    let digits = n.to_string();
+    let mut out = String::new();
+    for (i, c) in digits.chars().enumerate() {
+        if i > 0 && (digits.len() - i).is_multiple_of(3) {
+            out.push(',');
+        }
+        out.push(c);
+    }
+    out
 }

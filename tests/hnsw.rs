@@ -283,14 +283,19 @@ fn a_match_radius_matches_windows_in_the_service_as_in_batch() {
     );
 }
 
-/// `auto` stays exact below `engine.auto_switch_frames` and switches at it.
+/// `auto` (the default engine) is the exact engine, uncapped, below
+/// `engine.auto_switch_frames`: its labels are `urvc correct`'s. At the switch it is capped
+/// at m = 24 and matched by the graphs from then on: its labels are then
+/// `urvc correct --engine hnsw --top-m 24` switching at the same size. The switch is logged
+/// and reported in `/v1/stats`.
 #[test]
-fn auto_switches_at_the_configured_size() {
+fn auto_is_exact_below_the_switch_and_capped_hnsw_past_it() {
     let tmp = tempdir();
     let cfg = tmp.path().join("urvc.toml");
+    // 20-frame episodes: the switch at 30 episodes, past the cap of 24 other episodes.
     std::fs::write(
         &cfg,
-        "[engine]\nkind = \"auto\"\nauto_switch_frames = 250\n[engine.index]\nproj_dim = 16\n",
+        "[engine]\nauto_switch_frames = 600\n[engine.index]\nfit_frames = 600\nepisodes_per_query = 6\n",
     )
     .expect("config");
     let cfg_arg = cfg.to_string_lossy().to_string();
@@ -300,24 +305,50 @@ fn auto_switches_at_the_configured_size() {
         &["--config", &cfg_arg],
     );
     let all = serve_corpus();
-    let mut frames = 0usize;
-    for r in &all {
-        let (s, v) = server.post_one(r);
-        assert_eq!(s, 201, "{v}");
-        frames += r.embeddings.as_ref().map_or(0, Vec::len);
-        let want = if frames >= 250 { "hnsw" } else { "exact" };
-        assert_eq!(engine_of(&server), want, "at {frames} frames");
-        if frames >= 300 {
-            break;
-        }
-    }
-    assert!(frames >= 250, "the corpus must pass the switch size");
+    let (s, v) = server.post_ndjson(&all[..29].iter().collect::<Vec<_>>());
+    assert_eq!(s, 201, "{v}");
+    assert_eq!(engine_of(&server), "exact", "below the switch size");
+    let (_, stats) = server.get("/v1/stats?task=default");
+    assert_eq!(stats["switch_frames"], 600, "{stats}");
+    let order: Vec<String> = all.iter().map(|r| r.episode_id.clone()).collect();
+    assert_server_matches_batch(&server, tmp.path(), &all, &order[..29], &[]);
+    // The cap would have changed labels here: the exact phase is uncapped.
+    let recs: Vec<_> = all[..29].iter().collect();
+    let capped = batch_labels(tmp.path(), &recs, &["--top-m", "24"]);
+    assert!(
+        order[..29]
+            .iter()
+            .any(|id| server.labels(id).corrected != capped[id].corrected),
+        "no label differs under a cap of 24: the test cannot tell uncapped from capped"
+    );
+    assert!(!server.log().contains("switched from the exact engine"));
+    let (s, v) = server.post_one(&all[29]);
+    assert_eq!(s, 201, "{v}");
+    assert_eq!(engine_of(&server), "hnsw", "at the switch size");
     assert!(
         server
             .log()
             .contains("switched from the exact engine to hnsw"),
         "the switch is logged"
     );
+    let hnsw_args = [
+        "--engine",
+        "hnsw",
+        "--top-m",
+        "24",
+        "--index-fit-frames",
+        "600",
+        "--index-episodes-per-query",
+        "6",
+    ];
+    assert_server_matches_batch(&server, tmp.path(), &all, &order[..30], &hnsw_args);
+    for r in &all[30..] {
+        let (s, v) = server.post_one(r);
+        assert_eq!(s, 201, "{v}");
+    }
+    assert_server_matches_batch(&server, tmp.path(), &all, &order, &hnsw_args);
+    let (_, stats) = server.get("/v1/stats?task=default");
+    assert_eq!(stats["params"]["top_m"], 24, "{stats}");
 }
 
 fn index_stats(server: &Server) -> serde_json::Value {

@@ -268,12 +268,33 @@ fn clean_restart_serves_labels_at_once() {
     order.extend(extra.iter().map(|r| r.episode_id.clone()));
     order.retain(|id| id != &all[2].episode_id);
     assert_server_matches_batch(&server, tmp.path(), &everything, &order, &[]);
-    // After a kill -9 the saved labels are stale (older version): recomputed before serving.
+    // After a kill -9 the saved labels are stale (older version): the default engine loads
+    // its checkpoint from the clean shutdown and adds what the store holds beyond it, before
+    // serving.
     server.kill9();
     let server = Server::start(tmp.path(), &[("RUST_LOG", "info")], &[]);
-    assert!(server
-        .log()
-        .contains("derived state recomputed from the store"));
+    assert!(
+        server
+            .log()
+            .contains("derived state loaded from the index checkpoint and brought up to the store"),
+        "{}",
+        server.log()
+    );
+    assert_server_matches_batch(&server, tmp.path(), &everything, &order, &[]);
+    // The exact engine keeps no checkpoint: it recomputes everything from the store.
+    server.kill9();
+    let server = Server::start(
+        tmp.path(),
+        &[("RUST_LOG", "info"), ("URVC_ENGINE", "exact")],
+        &[],
+    );
+    assert!(
+        server
+            .log()
+            .contains("derived state recomputed from the store"),
+        "{}",
+        server.log()
+    );
     assert_server_matches_batch(&server, tmp.path(), &everything, &order, &[]);
 }
 

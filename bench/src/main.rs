@@ -106,9 +106,10 @@ enum Command {
         /// exact, hnsw or auto (as `engine.kind`).
         #[arg(long, value_enum, default_value_t = urvc::index::EngineKind::Hnsw)]
         engine: urvc::index::EngineKind,
-        /// The cap m.
-        #[arg(long, default_value_t = urvc::index::DEFAULT_HNSW_TOP_M)]
-        top_m: usize,
+        /// The cap m [default: as `engine.top_m`: hnsw 24, auto uncapped until a task
+        /// switches, then 24].
+        #[arg(long)]
+        top_m: Option<usize>,
         #[arg(long, default_value_t = 2)]
         threads: usize,
         /// Components of the graphs' projection.
@@ -427,7 +428,7 @@ fn run(command: Command) -> Result<()> {
         } => {
             let mut ec = urvc::config::EngineConfig {
                 kind: engine,
-                top_m: Some(top_m),
+                top_m,
                 ..urvc::config::EngineConfig::default()
             };
             ec.index.proj_dim = proj_dim;

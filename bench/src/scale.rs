@@ -230,7 +230,7 @@ pub fn bench_scale(
         snap.tasks
             .values()
             .next()
-            .map(|t| urvc::audit::audit_task(t, &cfg.params, cfg.audit, cfg.threads))
+            .map(|t| urvc::audit::audit_task(t, &t.stats.task.params, cfg.audit, cfg.threads))
             .transpose()
             .map_err(|e| e.to_string())?
     } else {

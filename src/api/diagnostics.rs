@@ -43,6 +43,8 @@ struct Job {
     episodes: Vec<Arc<Episode>>,
     /// The task's episode count when `episodes` is a sample of them.
     sampled_from: Option<usize>,
+    /// The parameters the task was labelled with (its cap once `auto` has switched it).
+    params: Params,
 }
 
 /// The finished diagnostics of one task version.
@@ -113,13 +115,9 @@ impl DiagnosticsView {
 }
 
 impl DiagnosticsCache {
-    /// Starts the worker, which corrects with `params` (the service's) on at most
+    /// Starts the worker, which corrects with each task's parameters on at most
     /// `max_episodes` episodes of a task (0: all); none when `enabled` is false.
-    pub fn start(
-        params: Params,
-        enabled: bool,
-        max_episodes: usize,
-    ) -> std::io::Result<DiagnosticsCache> {
+    pub fn start(enabled: bool, max_episodes: usize) -> std::io::Result<DiagnosticsCache> {
         let states: States = Arc::default();
         if !enabled {
             return Ok(DiagnosticsCache {
@@ -132,7 +130,7 @@ impl DiagnosticsCache {
         let worker_states = Arc::clone(&states);
         std::thread::Builder::new()
             .name("urvc-diagnostics".into())
-            .spawn(move || worker(&rx, &worker_states, &params))?;
+            .spawn(move || worker(&rx, &worker_states))?;
         Ok(DiagnosticsCache {
             states,
             jobs: Some(Mutex::new(tx)),
@@ -179,6 +177,7 @@ impl DiagnosticsCache {
                     .map(|&i| Arc::clone(&entries[i].episode))
                     .collect(),
                 sampled_from: (picked.len() < all).then_some(all),
+                params: task.stats.task.params,
             };
             let sent = jobs.lock().map(|tx| tx.send(job).is_ok()).unwrap_or(false);
             if sent {
@@ -213,7 +212,7 @@ pub fn sample_evenly(n: usize, max: usize) -> Vec<usize> {
 }
 
 /// Runs queued jobs one at a time, newest per task first-come; ends when the cache is dropped.
-fn worker(rx: &mpsc::Receiver<Job>, states: &States, params: &Params) {
+fn worker(rx: &mpsc::Receiver<Job>, states: &States) {
     while let Ok(first) = rx.recv() {
         // Coalesce: of the jobs waiting now, only the newest version of each task is run.
         let mut batch: Vec<Job> = vec![first];
@@ -238,7 +237,7 @@ fn worker(rx: &mpsc::Receiver<Job>, states: &States, params: &Params) {
                 correct_task(
                     &job.task,
                     &refs,
-                    params,
+                    &job.params,
                     opts,
                     &crate::correct::AllPairs,
                     &mut |_| {},

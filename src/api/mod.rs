@@ -205,7 +205,6 @@ pub async fn serve(
         started: Instant::now(),
         recordings: Arc::new(recordings),
         diagnostics: diagnostics::DiagnosticsCache::start(
-            config.engine.params(),
             config.server.diagnostics,
             config.server.diagnostics_max_episodes,
         )?,

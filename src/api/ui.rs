@@ -210,8 +210,17 @@ async fn get_export(State(s): Shared, q: QueryResult<ExportQuery>) -> Result<Res
     // An export is the store's recompute (exact, or the deterministic batch hnsw engine), so
     // that a version gives the same file whenever it is asked for; the exact engine's served
     // labels are that recompute, the hnsw engine's may not be (after restarts or deletions),
-    // so they are not exported from memory.
-    let exact = s.engine == crate::index::EngineKind::Exact;
+    // so they are not exported from memory. A task `auto` still matches exactly has the
+    // exact engine's labels (and a task never switches back).
+    let exact = match s.engine {
+        crate::index::EngineKind::Exact => true,
+        crate::index::EngineKind::Hnsw => false,
+        crate::index::EngineKind::Auto => latest
+            .tasks
+            .values()
+            .filter(|t| q.task.as_deref().is_none_or(|name| name == t.task))
+            .all(|t| t.stats.engine.as_deref() == Some("exact")),
+    };
     let source = match q.version {
         _ if !exact => match q.version {
             Some(v) if v > latest.version => {

@@ -532,7 +532,12 @@ pub(super) fn restore(w: &mut Writer, ck: Checkpoint, episodes: Vec<StoredEpisod
             members.get(s as usize)?.as_ref().map(|m| &m.g[..])
         });
         ts.kept = kept;
-        if let Some(m) = w.opts.params.top_m {
+        let cap = w
+            .opts
+            .engine
+            .task_params(&w.opts.params, file.index.is_some())
+            .top_m;
+        if let Some(m) = cap {
             // Checkpoints written when lists kept 2m: cut to what is kept now.
             ts.kept.cap_all(super::kept_cap(m));
         }

@@ -37,7 +37,11 @@ impl Writer {
                 dim: episode.dim,
             }),
         };
-        let cap = ts.index.as_ref().and(self.opts.params.top_m).map(kept_cap);
+        let cap = ts
+            .index
+            .as_ref()
+            .and(self.opts.engine.switched_cap(&self.opts.params))
+            .map(kept_cap);
         let t_nominate = t0.elapsed();
         let own_bounds = ts
             .bounds
@@ -181,14 +185,17 @@ impl Writer {
                         Some((s, ts.view(s)?, Some(&m.episode)))
                     })
                     .collect();
+                let cap = self.opts.engine.switched_cap(&self.opts.params);
                 let mut ip = index;
-                ip.episodes_per_query = ip
-                    .episodes_per_query
-                    .max(self.opts.params.top_m.unwrap_or(0));
+                ip.episodes_per_query = ip.episodes_per_query.max(cap.unwrap_or(0));
                 let built = TaskIndex::build(ip, self.opts.params.tau, self.mp.keep, &live);
                 drop(live);
-                if let Some(m) = self.opts.params.top_m {
+                if let Some(m) = cap {
                     ts.kept.cap_all(kept_cap(m));
+                }
+                if self.opts.params.top_m.is_none() {
+                    // Uncapped until now (`auto`): every frame is relabelled with the cap.
+                    ts.all_dirty();
                 }
                 tracing::info!(
                     task = %episode_task,

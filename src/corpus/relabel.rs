@@ -19,18 +19,19 @@ impl Writer {
                     tasks.remove(name);
                 }
                 Some(ts) => {
-                    let mut snap = index_while_relabelling(
-                        name,
-                        ts,
-                        &self.opts.params,
-                        self.version,
-                        self.opts.threads,
-                    );
+                    // A task the graphs match is labelled with their cap.
+                    let params = self
+                        .opts
+                        .engine
+                        .task_params(&self.opts.params, ts.index.is_some());
+                    let mut snap =
+                        index_while_relabelling(name, ts, &params, self.version, self.opts.threads);
                     snap.stats.vectors = Some(self.opts.vectors);
-                    if let (Some(ix), Engine::Hnsw { switch_frames, .. }) =
-                        (snap.stats.index.as_mut(), self.opts.engine)
-                    {
-                        ix.switch_frames = Some(switch_frames);
+                    if let Engine::Hnsw { switch_frames, .. } = self.opts.engine {
+                        snap.stats.switch_frames = Some(switch_frames);
+                        if let Some(ix) = snap.stats.index.as_mut() {
+                            ix.switch_frames = Some(switch_frames);
+                        }
                     }
                     let t = Instant::now();
                     if let Ok(json) = serde_json::to_string(&snap.stats) {

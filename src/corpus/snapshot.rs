@@ -42,7 +42,7 @@ impl LabelsEntry {
 
 /// A task's stats as the service publishes and records them: SPEC's ([`TaskStats`]) and what
 /// only the service knows — the engine that matched the task, its graphs, how its vectors
-/// are held. The JSON is `TaskStats`'s with these three keys after it.
+/// are held. The JSON is `TaskStats`'s with these keys after it.
 #[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct ServiceStats {
     #[serde(flatten)]
@@ -53,6 +53,10 @@ pub struct ServiceStats {
     /// With the hnsw engine: the task's graphs.
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub index: Option<crate::index::IndexStats>,
+    /// With `hnsw` or `auto`: the frames at which the task switches (or switched) from the
+    /// exact engine to the graphs.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub switch_frames: Option<usize>,
     /// How the embeddings were held (`engine.vectors`; pinned exports read it back to
     /// recompute the same labels).
     #[serde(skip_serializing_if = "Option::is_none", default)]
@@ -66,6 +70,7 @@ impl ServiceStats {
             task,
             engine: None,
             index: None,
+            switch_frames: None,
             vectors: None,
         }
     }

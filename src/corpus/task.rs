@@ -49,6 +49,16 @@ impl TaskState {
         view_of(&self.members, slot)
     }
 
+    /// Marks every live frame dirty: the next publish relabels the whole task.
+    pub(super) fn all_dirty(&mut self) {
+        for (slot, m) in self.members.iter().enumerate() {
+            if let Some(m) = m {
+                self.dirty
+                    .insert(slot as Slot, (0..m.g.len() as u32).collect());
+            }
+        }
+    }
+
     /// Drops episode `slot` from the match state: every frame it served loses that
     /// representative (the others keep their order) and is marked dirty; its graph points
     /// become tombstones. Returns its member, if it was still there.

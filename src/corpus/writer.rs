@@ -28,7 +28,13 @@ impl Writer {
         };
         Ok(Writer {
             store,
-            mp: MatchParams::for_params(&opts.params, false),
+            mp: MatchParams {
+                // A task the graphs will match is capped from its switch on: its lists are
+                // then cut to their best, which needs every kept similarity exact even while
+                // the task is uncapped (`auto`). The labels do not depend on it.
+                exact_scores: opts.engine.switched_cap(&opts.params).is_some(),
+                ..MatchParams::for_params(&opts.params, false)
+            },
             opts,
             version,
             tasks: BTreeMap::new(),

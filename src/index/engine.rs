@@ -21,12 +21,13 @@ pub const DEFAULT_HNSW_TOP_M: usize = 24;
 #[serde(rename_all = "lowercase")]
 pub enum EngineKind {
     /// Every in-band pair by blocked matrix products: the reference.
-    #[default]
     Exact,
     /// Band-partitioned HNSW graphs nominate the episode pairs to match (needs a cap m;
     /// default 24): for corpora of thousands of episodes.
     Hnsw,
-    /// The service only: exact until the corpus reaches `engine.auto_switch_frames`, then hnsw.
+    /// The service's default: each task exact (SPEC's labels, uncapped unless a cap is given)
+    /// until it holds `engine.auto_switch_frames` frames, then hnsw.
+    #[default]
     Auto,
 }
 
@@ -56,9 +57,11 @@ impl EngineKind {
         }
     }
 
-    /// Whether this engine needs a cap m ([`DEFAULT_HNSW_TOP_M`] when none is given).
+    /// Whether this engine caps every task from its first episode ([`DEFAULT_HNSW_TOP_M`]
+    /// when none is given). `auto` caps a task only once it has switched to hnsw
+    /// ([`Engine::switched_cap`]), so that below the switch its labels are `exact`'s.
     pub fn needs_cap(self) -> bool {
-        self != EngineKind::Exact
+        self == EngineKind::Hnsw
     }
 }
 
@@ -134,7 +137,31 @@ impl Engine {
         }
     }
 
-    /// Checks that `params` suit this engine (the hnsw engine needs a cap), naming the key.
+    /// The cap a task matched by this engine's graphs uses: `params`' own, else
+    /// [`DEFAULT_HNSW_TOP_M`] (the graphs nominate a bounded number of episodes, so an
+    /// uncapped list would depend on how many they nominate); none with the exact engine.
+    pub fn switched_cap(&self, params: &Params) -> Option<usize> {
+        match self {
+            Engine::Exact => params.top_m,
+            Engine::Hnsw { .. } => Some(params.top_m.unwrap_or(DEFAULT_HNSW_TOP_M)),
+        }
+    }
+
+    /// The parameters a task is labelled with: `params`, with the cap of
+    /// [`Engine::switched_cap`] once the task has `switched` to the graphs.
+    pub fn task_params(&self, params: &Params, switched: bool) -> Params {
+        Params {
+            top_m: if switched {
+                self.switched_cap(params)
+            } else {
+                params.top_m
+            },
+            ..*params
+        }
+    }
+
+    /// Checks that `params` suit a batch run of this engine (the hnsw engine needs a cap, as a
+    /// batch labels every frame with the parameters it is given), naming the key.
     pub fn check(&self, params: &Params) -> Result<(), String> {
         if let Engine::Hnsw { index, .. } = self {
             if params.top_m.is_none() {

@@ -1,6 +1,6 @@
 // Opens the urvc dashboard in Debian's headless Chromium (playwright-core) on a corpus whose
 // tasks have their verdicts, and prints as JSON what the top of the page says: each task's
-// banner, the episode the page opened by itself, and the ticks of the version and frame axes.
+// banner (with its engine line), the episode the page opened by itself, and the ticks of the version and frame axes.
 // Usage: node verdicts.mjs BASE_URL SCREENSHOT.png
 import { args, withBrowser } from "./chromium.mjs";
 
@@ -18,7 +18,7 @@ await withBrowser(async ctx => {
   out.firstSection = await page.$eval("main", m => m.firstElementChild.id);
   out.banners = await page.$$eval("#verdicts section", ss => ss.map(s => ({
     task: s.dataset.task, informative: s.dataset.informative, word: s.querySelector(".word").textContent,
-    reason: s.querySelector(".reason").textContent, tips: [...s.querySelectorAll("ul.try li")].map(li => li.textContent) })));
+    reason: s.querySelector(".reason").textContent, engine: s.querySelector(".engine")?.textContent ?? null, tips: [...s.querySelectorAll("ul.try li")].map(li => li.textContent) })));
   out.task = await page.$eval("#task", e => e.value);
   out.openedEpisode = await page.$eval("#ep-plot", e => e.dataset.episode);
   out.versionTicks = await page.$$eval("#history .uplot[data-xticks]", us => us.map(u => JSON.parse(u.dataset.xticks)));
