@@ -18,8 +18,22 @@ pub fn is_valid_id(id: &str) -> bool {
 /// Parses one episode from JSON text and validates it.
 pub fn parse_episode(text: &str) -> Result<Episode, InputError> {
     let mut de = serde_json::Deserializer::from_str(text);
-    let record: EpisodeRecord =
-        serde_path_to_error::deserialize(&mut de).map_err(|e| json_error(text, &e))?;
+    // The plain deserializer first: tracking the path of every element cost as much as
+    // parsing the numbers (a 439 MB corpus: ~0.5 s of ~4 s). Only a record that fails is
+    // parsed again with the path tracked, which gives the same error with its field.
+    let record = match EpisodeRecord::deserialize(&mut de) {
+        Ok(record) => record,
+        Err(_) => {
+            let mut de = serde_json::Deserializer::from_str(text);
+            return Err(
+                match serde_path_to_error::deserialize::<_, EpisodeRecord>(&mut de) {
+                    Err(e) => json_error(text, &e),
+                    // Cannot happen (the same input, the same deserializer); said plainly if it does.
+                    Ok(_) => InputError::new(InputErrorKind::BadJson, "not a valid episode record"),
+                },
+            );
+        }
+    };
     de.end().map_err(|e| {
         InputError::new(
             InputErrorKind::BadJson,
@@ -444,32 +458,88 @@ fn normalise_rows(flat: &mut [f32], dim: usize) -> Result<(), InputError> {
 /// a dimension that differs from the task's first episode. Blank lines are skipped.
 /// Episodes come back in file order, which is their ingest order.
 pub fn read_jsonl<R: BufRead>(reader: R) -> Result<Vec<Episode>, ReadError> {
+    read_chunked(reader, READ_CHUNK_BYTES)
+}
+
+/// [`read_jsonl`], parsing about `chunk_bytes` of text at a time.
+fn read_chunked<R: BufRead>(reader: R, chunk_bytes: usize) -> Result<Vec<Episode>, ReadError> {
     let mut episodes = Vec::new();
     let mut seen: HashMap<String, usize> = HashMap::new();
     let mut task_dim: HashMap<String, (usize, String)> = HashMap::new();
-    for (i, line) in reader.lines().enumerate() {
-        let lineno = i + 1;
-        let line = line.map_err(|e| ReadError::Io(lineno, e))?;
-        if line.trim().is_empty() {
-            continue;
+    let mut lines = reader.lines().enumerate();
+    loop {
+        // Lines are parsed a chunk at a time on every core, then checked in file order, so
+        // the first bad line is the one reported, as line by line. A chunk holds at most
+        // ~64 MiB of text beside the episodes parsed from it.
+        let mut chunk: Vec<(usize, String)> = Vec::new();
+        let mut bytes = 0usize;
+        let mut failed = None;
+        while bytes < chunk_bytes {
+            match lines.next() {
+                None => break,
+                Some((i, Err(e))) => {
+                    failed = Some(ReadError::Io(i + 1, e));
+                    break;
+                }
+                Some((i, Ok(line))) => {
+                    if line.trim().is_empty() {
+                        continue;
+                    }
+                    bytes += line.len();
+                    chunk.push((i + 1, line));
+                }
+            }
         }
-        let ep = parse_episode(&line).map_err(|e| ReadError::Input(e.at_line(lineno)))?;
-        if let Some(first) = seen.get(&ep.id) {
-            return Err(ReadError::Input(
-                InputError::new(
-                    InputErrorKind::DuplicateEpisode,
-                    format!("duplicate episode_id; first seen on line {first}"),
-                )
-                .episode(&ep.id)
-                .field("episode_id")
-                .at_line(lineno),
-            ));
+        if chunk.is_empty() {
+            return match failed {
+                Some(e) => Err(e),
+                None => Ok(episodes),
+            };
         }
-        check_task_dim(&mut task_dim, &ep).map_err(|e| ReadError::Input(e.at_line(lineno)))?;
-        seen.insert(ep.id.clone(), lineno);
-        episodes.push(ep);
+        let parsed: Vec<Result<Episode, InputError>> = {
+            use rayon::prelude::*;
+            chunk
+                .par_iter()
+                .map(|(lineno, line)| parse_episode(line).map_err(|e| e.at_line(*lineno)))
+                .collect()
+        };
+        for ((lineno, _), ep) in chunk.iter().zip(parsed) {
+            let lineno = *lineno;
+            let ep = ep.map_err(ReadError::Input)?;
+            check_next(&mut seen, &mut task_dim, &ep, lineno)?;
+            episodes.push(ep);
+        }
+        if let Some(e) = failed {
+            return Err(e);
+        }
     }
-    Ok(episodes)
+}
+
+/// Text of JSON Lines parsed at once by [`read_jsonl`].
+const READ_CHUNK_BYTES: usize = 64 << 20;
+
+/// Refuses the episode on `lineno` if its id was seen on an earlier line or its task has
+/// another dimension; records it otherwise.
+fn check_next(
+    seen: &mut HashMap<String, usize>,
+    task_dim: &mut HashMap<String, (usize, String)>,
+    ep: &Episode,
+    lineno: usize,
+) -> Result<(), ReadError> {
+    if let Some(first) = seen.get(&ep.id) {
+        return Err(ReadError::Input(
+            InputError::new(
+                InputErrorKind::DuplicateEpisode,
+                format!("duplicate episode_id; first seen on line {first}"),
+            )
+            .episode(&ep.id)
+            .field("episode_id")
+            .at_line(lineno),
+        ));
+    }
+    check_task_dim(task_dim, ep).map_err(|e| ReadError::Input(e.at_line(lineno)))?;
+    seen.insert(ep.id.clone(), lineno);
+    Ok(())
 }
 
 /// Refuses `ep` if its task already has episodes of another dimension; records it otherwise.
@@ -492,5 +562,75 @@ pub fn check_task_dim(
             task_dim.insert(ep.task.clone(), (ep.dim, ep.id.clone()));
             Ok(())
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::Cursor;
+
+    /// What a read gives, comparable: the episodes' ids and vectors, or the error's text.
+    fn outcome(r: Result<Vec<Episode>, ReadError>) -> Result<Vec<(String, Vec<f32>)>, String> {
+        r.map(|eps| {
+            eps.into_iter()
+                .map(|e| (e.id.clone(), e.embeddings.view().f32().into_owned()))
+                .collect()
+        })
+        .map_err(|e| e.to_string())
+    }
+
+    fn line(id: &str, task: &str, rows: &[&[f32]]) -> String {
+        serde_json::json!({ "episode_id": id, "task": task, "embeddings": rows }).to_string()
+    }
+
+    /// Parsing a chunk of lines at once on every core gives what reading line by line gives,
+    /// whatever the chunk size: the same episodes in file order, and the first bad line's
+    /// error (a bad line, a duplicate id or a second dimension, in either order) by its line.
+    #[test]
+    fn chunked_parallel_reads_equal_line_by_line() {
+        let good: Vec<String> = (0..7)
+            .map(|i| line(&format!("e{i}"), "t", &[&[1.0, i as f32], &[0.5, 2.0]]))
+            .collect();
+        let mut inputs: Vec<Vec<String>> = vec![good.clone()];
+        for at in [0usize, 3, 6] {
+            let mut bad = good.clone();
+            bad[at] = "{\"episode_id\": \"x\", \"embeddings\": [[1, \"a\"]]}".into();
+            inputs.push(bad);
+            let mut dup = good.clone();
+            dup[at] = line("e1", "u", &[&[1.0]]);
+            inputs.push(dup);
+            let mut dim = good.clone();
+            dim[at] = line(&format!("d{at}"), "t", &[&[1.0, 2.0, 3.0]]);
+            inputs.push(dim);
+        }
+        // A duplicate before a bad line, and a bad line before a duplicate.
+        let mut both = good.clone();
+        both[2] = line("e0", "t", &[&[1.0, 0.0]]);
+        both[4] = "{\"episode_id\": 5}".into();
+        inputs.push(both.clone());
+        both.swap(2, 4);
+        inputs.push(both);
+        for lines in inputs {
+            let mut text = lines.join("\n\n");
+            text.push('\n');
+            let whole = outcome(read_chunked(Cursor::new(&text), usize::MAX));
+            for chunk in [1, 40, 100, 1000] {
+                let got = outcome(read_chunked(Cursor::new(&text), chunk));
+                assert_eq!(got, whole, "chunk {chunk}: {text}");
+            }
+        }
+        assert!(outcome(read_chunked(Cursor::new(good.join("\n")), 1)).is_ok_and(|e| e.len() == 7));
+    }
+
+    /// The fast path (no path tracking) and the error path agree: a bad record is refused
+    /// with the field and frame the tracked parse names.
+    #[test]
+    fn a_refused_record_still_names_its_field_and_frame() {
+        let e = parse_episode("{\"episode_id\": \"a\", \"embeddings\": [[1, 2], [3, \"x\"]]}")
+            .expect_err("a string in an embedding");
+        assert_eq!(e.field.as_deref(), Some("embeddings"));
+        assert_eq!(e.frame, Some(1));
+        assert!(e.message.contains("expected a number"), "{}", e.message);
     }
 }
