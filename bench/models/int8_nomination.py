@@ -15,8 +15,13 @@ product in it can be its row's or its column's best).
 """
 import argparse
 import json
+import os
+import sys
 
 import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "peers"))
+from common import read_corpus  # noqa: E402
 
 
 def quantise(x):
@@ -33,16 +38,11 @@ def main():
     p.add_argument("--keep", type=float, default=0.9)
     a = p.parse_args()
     eps = []
-    with open(a.corpus) as f:
-        for line in f:
-            if len(eps) == a.episodes:
-                break
-            r = json.loads(line)
-            e = np.asarray(r["embeddings"], dtype=np.float64)
-            e /= np.linalg.norm(e, axis=1, keepdims=True)
-            n = len(e)
-            idx = np.asarray(r.get("frame_index") or range(n), dtype=np.float64)
-            eps.append((e, (idx + 1) / (r.get("num_frames") or n), quantise(e)))
+    for _, _, e, g in read_corpus(a.corpus)[: a.episodes]:
+        # Unit in f64, as the bound assumes.
+        e = e.astype(np.float64)
+        e /= np.linalg.norm(e, axis=1, keepdims=True)
+        eps.append((e, g, quantise(e)))
     pairs = survivors = frames = doubt = cells = cells_needed = 0
     bound_sum = 0.0
     for i, (ea, ga, (qa, sa, da)) in enumerate(eps):

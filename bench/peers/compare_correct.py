@@ -17,30 +17,12 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
-import time
+
+from common import read_labels, run
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-
-
-def run(cmd, env):
-    t0 = time.perf_counter()
-    out = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    took = time.perf_counter() - t0
-    if out.returncode != 0:
-        sys.exit(f"{cmd[0]} failed ({out.returncode}): {out.stderr[-2000:]}")
-    return took, out.stdout
-
-
-def labels(path):
-    by_id = {}
-    with open(path) as f:
-        for line in f:
-            r = json.loads(line)
-            by_id[r["episode_id"]] = (r["corrected"], r["num_matches"])
-    return by_id
 
 
 def main():
@@ -71,7 +53,8 @@ def main():
             times[name].append(took)
             if name == "faiss":
                 peer_phases = json.loads(stdout)
-    ours, theirs = labels(out["urvc"]), labels(out["faiss"])
+    ours = read_labels(out["urvc"], "corrected", "num_matches")
+    theirs = read_labels(out["faiss"], "corrected", "num_matches")
     max_diff, frames, matches_differ, differ = 0.0, 0, 0, 0
     for eid, (c, n) in ours.items():
         pc, pn = theirs[eid]
@@ -90,7 +73,7 @@ def main():
     }
     if a.baseline:
         report["baseline_over_urvc"] = med["baseline"] / med["urvc"]
-        report["baseline_labels_identical"] = labels(out["baseline"]) == ours
+        report["baseline_labels_identical"] = read_labels(out["baseline"], "corrected", "num_matches") == ours
     print(json.dumps(report, indent=1))
 
 

@@ -17,34 +17,16 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
-import time
+
+from common import read_labels, run
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def run(cmd, env=None):
-    t0 = time.perf_counter()
-    out = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    took = time.perf_counter() - t0
-    if out.returncode != 0:
-        sys.exit(f"{cmd[0]} failed ({out.returncode}): {out.stderr[-2000:]}")
-    return took, out.stdout
-
-
-def corrected(path):
-    by_id = {}
-    with open(path) as f:
-        for line in f:
-            r = json.loads(line)
-            by_id[r["episode_id"]] = r["corrected"]
-    return by_id
-
-
 def error(labels, exact):
-    diffs = sorted(abs(x - y) for eid, c in exact.items() for x, y in zip(labels[eid], c))
+    diffs = sorted(abs(x - y) for eid, (c,) in exact.items() for x, y in zip(labels[eid][0], c))
     return {"mae": sum(diffs) / len(diffs), "p99": diffs[int(0.99 * (len(diffs) - 1))],
             "max": diffs[-1]}
 
@@ -81,13 +63,13 @@ def main():
          "--threads", str(a.threads)])
     run([urvc, "correct", "--input", corpus, "--output", hnsw_out, "--engine", "hnsw",
          "--threads", str(a.threads)])
-    exact = corrected(exact_out)
+    exact = read_labels(exact_out, "corrected")
     med = {k: statistics.median(v) for k, v in times.items()}
     print(json.dumps({
         "episodes": a.episodes, "threads": a.threads, "runs_s": times, "median_s": med,
         "faiss_over_urvc": med["faiss"] / med["urvc"], "faiss_last_run": peer_last,
-        "urvc_label_error": error(corrected(hnsw_out), exact),
-        "faiss_label_error": error(corrected(peer_out), exact),
+        "urvc_label_error": error(read_labels(hnsw_out, "corrected"), exact),
+        "faiss_label_error": error(read_labels(peer_out, "corrected"), exact),
     }, indent=1))
 
 

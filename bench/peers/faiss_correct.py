@@ -22,16 +22,7 @@ import time
 import numpy as np
 import faiss
 
-
-def time_labels(rec, n):
-    idx = rec.get("frame_index") or list(range(n))
-    total = rec.get("num_frames") or n
-    return (np.asarray(idx, dtype=np.float64) + 1.0) / float(total)
-
-
-def normalise(x):
-    x = np.asarray(x, dtype=np.float32)
-    return x / np.linalg.norm(x, axis=1, keepdims=True)
+from common import read_corpus
 
 
 def correct_task(eps, tau, rho, block=4096):
@@ -112,14 +103,8 @@ def main():
         faiss.omp_set_num_threads(a.threads)
     t0 = time.perf_counter()
     tasks = {}
-    with open(a.input) as f:
-        for line in f:
-            if not line.strip():
-                continue
-            rec = json.loads(line)
-            emb = normalise(rec["embeddings"])
-            tasks.setdefault(rec.get("task", "default"), []).append(
-                (rec["episode_id"], emb, time_labels(rec, len(emb))))
+    for eid, task, emb, g in read_corpus(a.input):
+        tasks.setdefault(task, []).append((eid, emb, g))
     t_read = time.perf_counter() - t0
     t_search = t_choose = 0.0
     reps = frames = 0

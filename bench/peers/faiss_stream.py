@@ -28,6 +28,8 @@ import time
 import numpy as np
 import faiss
 
+from common import read_corpus
+
 
 class Task:
     """One task's graph and, per frame id, its best `m` representatives (one per other
@@ -106,18 +108,7 @@ def main():
         faiss.omp_set_num_threads(a.threads)
     # The corpus is read first and not timed: the service's stream (`urvc-bench scale`)
     # makes its episodes in process, and what is compared is the write path.
-    arriving = []
-    with open(a.input) as f:
-        for line in f:
-            if not line.strip():
-                continue
-            rec = json.loads(line)
-            emb = np.asarray(rec["embeddings"], dtype=np.float32)
-            emb /= np.linalg.norm(emb, axis=1, keepdims=True)
-            n = len(emb)
-            idx = np.asarray(rec.get("frame_index") or range(n), dtype=np.float64)
-            g = (idx + 1.0) / float(rec.get("num_frames") or n)
-            arriving.append((rec["episode_id"], rec.get("task", "default"), emb, g))
+    arriving = read_corpus(a.input)
     t_start = time.perf_counter()
     t_faiss = 0.0
     tasks, order = {}, []
