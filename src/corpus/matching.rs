@@ -193,8 +193,8 @@ impl Writer {
                 if let Some(m) = cap {
                     ts.kept.cap_all(kept_cap(m));
                 }
-                if self.opts.params.top_m.is_none() {
-                    // Uncapped until now (`auto`): every frame is relabelled with the cap.
+                if cap != self.opts.params.top_m {
+                    // The task's cap changed (`auto` without one): every frame is relabelled.
                     ts.all_dirty();
                 }
                 tracing::info!(
